@@ -1,0 +1,44 @@
+"""ament_python setup for zipmvs_ros: works with `pip install -e .` and with `colcon build`."""
+from glob import glob
+
+from setuptools import find_packages, setup
+
+PACKAGE = "zipmvs_ros"
+
+setup(
+    name=PACKAGE,
+    version="0.1.0",
+    packages=find_packages(include=[PACKAGE, f"{PACKAGE}.*"]),
+    package_data={PACKAGE: ["weights/*.pt"]},
+    data_files=[
+        ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
+        (f"share/{PACKAGE}", ["package.xml"]),
+        (f"share/{PACKAGE}/config", glob("config/*")),
+    ],
+    python_requires=">=3.10",
+    # torch is installed by the Makefile (TORCH_SPEC) or by the platform (Jetson wheels),
+    # never pulled from here: an unpinned torch would download a multi-GB CUDA build.
+    # The ROS wheels live in requirements/ros-wheels.txt: on a robot colcon uses apt ROS.
+    install_requires=[
+        "numpy>=1.24",
+        "opencv-python-headless>=4.8",
+        "mcap>=1.1",
+        "rosbags>=0.10",
+    ],
+    extras_require={
+        # Training data: scikit-image ships real photographs used as textures; tqdm draws progress.
+        "train": ["scikit-image>=0.22", "tqdm>=4.60"],
+        "test": ["pytest>=7", "plyfile>=1.0", "mcap-ros2-support>=0.5"],
+    },
+    zip_safe=True,
+    maintainer="zipmvs_ros team",
+    maintainer_email="zipmvs@example.com",
+    description="ZipMVS multi-view stereo depth for ROS 2 with compressed cost volumes.",
+    license="MIT",
+    entry_points={
+        "console_scripts": [
+            "zipmvs-demo = zipmvs_ros.tools.demo:main",
+            "zipmvs-bench = zipmvs_ros.tools.bench:main",
+        ],
+    },
+)
