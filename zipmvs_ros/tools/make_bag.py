@@ -1,0 +1,109 @@
+"""``zipmvs-make-bag``: render a synthetic camera sequence and write it as a rosbag2 MCAP bag.
+
+Example::
+
+    zipmvs-make-bag bags/space_flyaround --family space --motion orbit --frames 30 --hz 5 \\
+        --size 256x320 --seed 1
+
+Topics (header.frame_id "camera_optical_frame" unless told otherwise):
+
+* ``/camera/image_raw``   sensor_msgs/Image rgb8
+* ``/camera/camera_info`` sensor_msgs/CameraInfo (plumb_bob, zero distortion)
+* ``/camera/pose``        geometry_msgs/PoseStamped, world_T_camera-optical, frame_id "world"
+* ``/camera/depth_gt``    sensor_msgs/Image 32FC1 metres, NaN invalid
+* ``/zipmvs/info``        std_msgs/String JSON (latched): depth_min, depth_max, generator settings,
+  also in metadata.yaml ``custom_data`` (see :mod:`zipmvs_ros.data.bags`).
+
+Frame ``i`` is stamped ``start + i / hz`` seconds; header stamps equal the bag's log times.
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+
+from zipmvs_ros.core.errors import ZipMVSError
+
+LOG = logging.getLogger(__name__)
+
+FAMILIES = ("space", "ground")
+MOTIONS = ("orbit", "forward", "sideways")
+DEFAULT_MOTION = {"space": "orbit", "ground": "forward"}
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    """"HxW" (e.g. "256x320") -> (H, W)."""
+    parts = text.lower().split("x")
+    try:
+        h, w = (int(p) for p in parts)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"size must be HEIGHTxWIDTH like 256x320, got {text!r}") from None
+    if h < 8 or w < 8:
+        raise argparse.ArgumentTypeError(f"size must be at least 8x8, got {text!r}")
+    return h, w
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Command-line interface of zipmvs-make-bag."""
+    p = argparse.ArgumentParser(prog="zipmvs-make-bag", description=__doc__.split("\n\n")[0])
+    p.add_argument("out", type=Path, help="bag directory to create")
+    p.add_argument("--family", choices=FAMILIES, default="space", help="scene family (default space)")
+    p.add_argument("--frames", type=int, default=30, help="number of frames (default 30)")
+    p.add_argument("--hz", type=float, default=5.0, help="frame rate of the stamps (default 5)")
+    p.add_argument("--size", type=parse_size, default=(256, 320), help="HxW (default 256x320)")
+    p.add_argument("--seed", type=int, default=0, help="scene seed (default 0)")
+    p.add_argument("--motion", choices=MOTIONS, default=None,
+                   help="camera motion (default: orbit for space, forward for ground)")
+    p.add_argument("--start-sec", type=float, default=1_700_000_000.0,
+                   help="stamp of the first frame in seconds since the epoch (default 1.7e9)")
+    p.add_argument("--frame-id", default="camera_optical_frame", help="header.frame_id of camera topics")
+    p.add_argument("--no-depth", action="store_true", help="omit /camera/depth_gt")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing bag directory")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Render, write the bag, print a one-line summary. Returns the exit status."""
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    if args.frames < 2:
+        print("error: --frames must be at least 2", file=sys.stderr)
+        return 2
+    if not args.hz > 0:
+        print("error: --hz must be positive", file=sys.stderr)
+        return 2
+    motion = args.motion or DEFAULT_MOTION[args.family]
+    try:
+        from zipmvs_ros.data.synthetic import render_sequence
+    except ImportError as err:
+        print(f"error: the synthetic scene generator is not available ({err})", file=sys.stderr)
+        return 2
+    from zipmvs_ros.data.bags import write_sequence
+
+    try:
+        frames, depth_min, depth_max = render_sequence(
+            seed=args.seed, family=args.family, n_frames=args.frames, hw=args.size, motion=motion)
+        start_ns = int(round(args.start_sec * 1e9))
+        for i, frame in enumerate(frames):
+            frame.stamp_ns = start_ns + int(round(i * 1e9 / args.hz))
+            frame.frame_id = args.frame_id
+            if args.no_depth:
+                frame.depth_gt = None
+        info = {
+            "depth_min": float(depth_min), "depth_max": float(depth_max), "family": args.family,
+            "motion": motion, "seed": args.seed, "frames": len(frames), "hz": args.hz,
+            "size": list(args.size), "generator": "zipmvs-make-bag",
+        }
+        out = write_sequence(args.out, frames, info, overwrite=args.overwrite)
+    except ZipMVSError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
+    size_mb = sum(f.stat().st_size for f in out.iterdir()) / 1e6
+    print(f"wrote {out}: {len(frames)} frames {args.size[0]}x{args.size[1]} at {args.hz:g} Hz, "
+          f"depth {depth_min:.3f}..{depth_max:.3f}, {size_mb:.1f} MB")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
