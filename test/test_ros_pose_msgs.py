@@ -16,7 +16,8 @@ Q90Z = (0.0, 0.0, np.sqrt(0.5), np.sqrt(0.5))
 T90Z = np.array([[0.0, -1.0, 0.0, 1.0], [1.0, 0.0, 0.0, 2.0], [0.0, 0.0, 1.0, 3.0], [0.0, 0.0, 0.0, 1.0]])
 
 
-def _fill(pose: object, q: tuple[float, float, float, float] = Q90Z, xyz: tuple[float, float, float] = (1.0, 2.0, 3.0)) -> None:
+def _fill(pose: object, q: tuple[float, float, float, float] = Q90Z,
+          xyz: tuple[float, float, float] = (1.0, 2.0, 3.0)) -> None:
     pose.position.x, pose.position.y, pose.position.z = xyz
     pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w = q
 

@@ -208,7 +208,8 @@ class KeyframeBuffer:
             raise ConfigError(f"max_size must be >= 2, got {max_size}")
         if not min_translation_ratio > 0 or not min_rotation_deg > 0:
             raise ConfigError(
-                f"min_translation_ratio and min_rotation_deg must be > 0, got {min_translation_ratio}, {min_rotation_deg}"
+                "min_translation_ratio and min_rotation_deg must be > 0, "
+                f"got {min_translation_ratio}, {min_rotation_deg}"
             )
         if eviction not in ("oldest", "redundant"):
             raise ConfigError(f"eviction must be 'oldest' or 'redundant', got {eviction!r}")

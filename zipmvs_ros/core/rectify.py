@@ -123,7 +123,9 @@ class CameraModel:
         if not r.is_full:
             if r.width <= 0 or r.height <= 0:
                 raise InputError(f"ROI with an offset needs a positive size, got {r}")
-            if r.x_offset < 0 or r.y_offset < 0 or r.x_offset + r.width > self.width or r.y_offset + r.height > self.height:
+            outside_x = r.x_offset < 0 or r.x_offset + r.width > self.width
+            outside_y = r.y_offset < 0 or r.y_offset + r.height > self.height
+            if outside_x or outside_y:
                 raise InputError(f"ROI {r} does not fit the {self.width}x{self.height} sensor")
         R = np.asarray(self.R, dtype=np.float64)
         if R.shape != (3, 3):
