@@ -292,3 +292,17 @@ def test_make_bag_tool(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: 
     assert "exists already" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         make_bag.main([str(out), "--size", "12by16"])
+
+
+def test_compressed_bag_round_trip(tmp_path: Path) -> None:
+    from mcap_ros2.reader import read_ros2_messages
+
+    frames = plane_frames()
+    out = bags.write_sequence(tmp_path / "z", frames, {"depth_min": 1.0, "depth_max": 3.0}, compress=True)
+    mcap_file = next(out.glob("*.mcap"))
+    assert b"zstd" in mcap_file.read_bytes()  # chunk records name their compression
+    got = bags.read_frames(out)
+    for a, b in zip(got, frames):
+        np.testing.assert_array_equal(a.image, b.image)
+    decoded = [m for m in read_ros2_messages(str(mcap_file)) if m.channel.topic == "/camera/image_raw"]
+    assert [m.log_time_ns for m in decoded] == [f.stamp_ns for f in frames]

@@ -26,7 +26,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
-from rosbags.rosbag2 import Reader, StoragePlugin, Writer
+from rosbags.rosbag2 import CompressionFormat, CompressionMode, Reader, StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 from rosbags.typesys.store import Typestore
 
@@ -282,11 +282,13 @@ class BagWriter:
     """
 
     def __init__(self, path: str | Path, *, overwrite: bool = False, version: int = 9,
-                 typestore: Typestore | None = None) -> None:
+                 compress: bool = False, typestore: Typestore | None = None) -> None:
         """Args:
             path: bag directory to create (must not exist unless ``overwrite``).
             overwrite: replace an existing bag directory (one holding metadata.yaml or empty).
             version: rosbag2 metadata version, 8 or 9.
+            compress: zstd-compress MCAP chunks (MCAP's own compression, which ``ros2 bag``,
+                rosbags and the mcap readers decode transparently; metadata says no compression).
             typestore: message type store; ROS 2 Jazzy by default.
         """
         self.path = Path(path)
@@ -302,6 +304,8 @@ class BagWriter:
             shutil.rmtree(self.path)
         self.ts = typestore or jazzy_typestore()
         self._writer = Writer(self.path, version=version, storage_plugin=StoragePlugin.MCAP)
+        if compress:
+            self._writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
         self._connections: dict[str, Any] = {}
         self._open = False
 
@@ -630,20 +634,21 @@ def read_frames(path: str | Path, prefix: str = "/camera", *, with_depth: bool =
 
 
 def write_sequence(path: str | Path, frames: Sequence[Frame], info: dict[str, Any] | None = None, *,
-                   prefix: str = "/camera", world_frame: str = "world", overwrite: bool = False) -> Path:
+                   prefix: str = "/camera", world_frame: str = "world", overwrite: bool = False,
+                   compress: bool = False) -> Path:
     """Write Frames (and optional sequence info) as a bag; return the bag directory.
 
     Topics: ``{prefix}/image_raw`` (rgb8), ``{prefix}/camera_info``, ``{prefix}/pose``
     (PoseStamped of the optical frame in ``world_frame``), ``{prefix}/depth_gt`` (32FC1, NaN
     invalid) for frames that carry depth, and :data:`INFO_TOPIC` when ``info`` is given. Header
-    stamps and log times are the frames' ``stamp_ns``.
+    stamps and log times are the frames' ``stamp_ns``. ``compress``: zstd MCAP chunks.
     """
     if not frames:
         raise InputError("write_sequence needs at least one frame")
     stamps = [f.stamp_ns for f in frames]
     if any(b <= a for a, b in zip(stamps, stamps[1:])):
         raise InputError("frame stamps must be strictly increasing (set Frame.stamp_ns)")
-    with BagWriter(path, overwrite=overwrite) as bag:
+    with BagWriter(path, overwrite=overwrite, compress=compress) as bag:
         if info is not None:
             bag.write_sequence_info(info, stamps[0])
         for frame in frames:

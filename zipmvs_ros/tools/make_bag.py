@@ -59,6 +59,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="stamp of the first frame in seconds since the epoch (default 1.7e9)")
     p.add_argument("--frame-id", default="camera_optical_frame", help="header.frame_id of camera topics")
     p.add_argument("--no-depth", action="store_true", help="omit /camera/depth_gt")
+    p.add_argument("--compress", action="store_true", help="zstd-compress the MCAP chunks")
     p.add_argument("--overwrite", action="store_true", help="replace an existing bag directory")
     return p
 
@@ -95,7 +96,7 @@ def main(argv: list[str] | None = None) -> int:
             "motion": motion, "seed": args.seed, "frames": len(frames), "hz": args.hz,
             "size": list(args.size), "generator": "zipmvs-make-bag",
         }
-        out = write_sequence(args.out, frames, info, overwrite=args.overwrite)
+        out = write_sequence(args.out, frames, info, overwrite=args.overwrite, compress=args.compress)
     except ZipMVSError as err:
         print(f"error: {err}", file=sys.stderr)
         return 1
