@@ -1,0 +1,72 @@
+"""DDR / CD offsets / ARNet clamp / coarse hypotheses / confidence definition."""
+from __future__ import annotations
+
+import torch
+
+from zipmvs_ros.model.hypotheses import (
+    ARNet,
+    DifferentiableDepthRange,
+    central_dense_offsets,
+    uniform_inverse_hypotheses,
+)
+from zipmvs_ros.model.regression import hypothesis_confidence, regress_depth
+
+
+def test_cd_offsets_exact() -> None:
+    offsets = central_dense_offsets(4, dtype=torch.float64)
+    expected = torch.tensor([-1.0, -1.0 / 9.0, 1.0 / 9.0, 1.0], dtype=torch.float64)
+    assert torch.allclose(offsets, expected, atol=1e-15)
+
+
+def test_uniform_inverse_hypotheses_are_uniform_in_inverse_depth() -> None:
+    d_min = torch.tensor([0.5, 2.0])
+    d_max = torch.tensor([4.0, 10.0])
+    hyp = uniform_inverse_hypotheses(d_min, d_max, 48, (3, 5))
+    assert hyp.shape == (2, 48, 3, 5)
+    inv = 1.0 / hyp[:, :, 0, 0]
+    steps = inv[:, 1:] - inv[:, :-1]
+    assert torch.allclose(steps, steps[:, :1].expand_as(steps), rtol=1e-4)
+    assert torch.allclose(hyp[:, 0, 0, 0], d_min) and torch.allclose(hyp[:, -1, 0, 0], d_max)
+
+
+def test_arnet_output_clamped() -> None:
+    net = ARNet(0.5, 5.0)
+    with torch.no_grad():
+        net.head.bias.fill_(100.0)
+        assert (net(torch.rand(1, 1, 8, 8)) == 5.0).all()
+        net.head.bias.fill_(-100.0)
+        assert (net(torch.rand(1, 1, 8, 8)) == 0.5).all()
+
+
+def test_ddr_formula_and_bounds() -> None:
+    ddr = DifferentiableDepthRange(4, theta_init=0.05, zeta_min=0.5, zeta_max=5.0).eval()
+    d_min, d_max = torch.tensor([1.0]), torch.tensor([10.0])
+    depth = torch.full((1, 1, 4, 4), 3.0)
+    conf = torch.rand(1, 1, 4, 4)
+    with torch.no_grad():
+        hyp, coeff = ddr(depth, conf, d_min, d_max)
+    assert hyp.shape == (1, 4, 4, 4)
+    assert ((coeff >= 0.5) & (coeff <= 5.0)).all()
+    offsets = central_dense_offsets(4).view(1, 4, 1, 1)
+    expect_inv = 1.0 / 3.0 + 0.05 * (1.0 - 0.1) * coeff * offsets
+    assert torch.allclose(1.0 / hyp, expect_inv, rtol=1e-5)
+    # A depth at the edge of the range with a huge interval still stays inside [d_min, d_max].
+    with torch.no_grad():
+        ddr.theta.fill_(10.0)
+        hyp, _ = ddr(torch.full((1, 1, 4, 4), 1.01), conf, d_min, d_max)
+    assert (hyp >= 1.0 - 1e-5).all() and (hyp <= 10.0 + 1e-4).all()
+
+
+def test_confidence_sums_three_nearest_hypotheses() -> None:
+    # Unevenly spaced hypotheses: 1.0, 1.1, 2.0, 4.0, 8.0 with a hand-built probability.
+    hyp = torch.tensor([1.0, 1.1, 2.0, 4.0, 8.0]).view(1, 5, 1, 1)
+    prob = torch.tensor([0.1, 0.2, 0.3, 0.3, 0.1]).view(1, 5, 1, 1)
+    depth = regress_depth(prob, hyp)
+    assert torch.allclose(depth, torch.tensor(0.1 + 0.22 + 0.6 + 1.2 + 0.8).view(1, 1, 1, 1))
+    # depth = 2.92: nearest by distance are 2.0 (0.92), 4.0 (1.08), 1.1 (1.82) -> 0.3 + 0.3 + 0.2.
+    conf = hypothesis_confidence(prob, hyp, depth, neighbours=3)
+    assert torch.allclose(conf, torch.tensor(0.8).view(1, 1, 1, 1))
+    # By index neighbours it would be 0.2 + 0.3 + 0.3 as well, so check a case where they differ.
+    depth2 = torch.tensor(1.05).view(1, 1, 1, 1)
+    conf2 = hypothesis_confidence(prob, hyp, depth2, neighbours=3)
+    assert torch.allclose(conf2, torch.tensor(0.1 + 0.2 + 0.3).view(1, 1, 1, 1))

@@ -1,0 +1,164 @@
+"""GRU-based Depth Speculator (GDS): one speculative depth hypothesis per pixel.
+
+For each pixel and each of K directions, the previous-level depth is sampled at ``samples``
+equally spaced points on the segment from the pixel to the (learned) outermost point at
+``radius`` pixels; the outermost point's 2D offset is predicted from the reference features like
+a deformable convolution's offsets, and the inner points stay equally spaced on the segment to
+it. A convolutional GRU reads x_k = [pixel feature, sampled depth] from the outermost sample
+inwards; a depth head on the last hidden state gives one candidate per direction plus a score;
+softmax over directions and winner-take-all select the speculative depth.
+
+Gradient through the selection: the forward value is the winner-take-all candidate; the
+backward pass uses the softmax-weighted mean of the candidates (straight-through estimator),
+so the direction scores, the GRU and the offsets all receive gradients.
+
+Depths enter and leave the GRU as normalised inverse depth n = (1/d - 1/d_max) /
+(1/d_min - 1/d_max) in [0, 1], so the module is independent of the scene's scale.
+
+The GRU gates use 1x1 convolutions over [h, x]; the feature part of x is identical for every
+step and direction, so its contribution is computed once per level (exactly equal to the
+concatenation, at a fraction of the cost).
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+
+def _to_normalised_inverse(depth: torch.Tensor, d_min: torch.Tensor, d_max: torch.Tensor) -> torch.Tensor:
+    shape = (-1,) + (1,) * (depth.dim() - 1)
+    inv_near = (1.0 / d_min).reshape(shape)
+    inv_far = (1.0 / d_max).reshape(shape)
+    return (1.0 / depth.clamp_min(1e-6) - inv_far) / (inv_near - inv_far)
+
+
+def _from_normalised_inverse(n: torch.Tensor, d_min: torch.Tensor, d_max: torch.Tensor) -> torch.Tensor:
+    shape = (-1,) + (1,) * (n.dim() - 1)
+    inv_near = (1.0 / d_min).reshape(shape)
+    inv_far = (1.0 / d_max).reshape(shape)
+    return 1.0 / (inv_far + n.clamp(0.0, 1.0) * (inv_near - inv_far))
+
+
+class DepthSpeculator(nn.Module):
+    """GDS for one level.
+
+    Args:
+        feat_channels: C of the reference feature at this level.
+        directions: K sampling directions (8 at level 2, 4 at level 1).
+        radius: distance of the outermost sample, in pixels of this level.
+        samples: points per direction (4).
+        hidden: GRU hidden channels.
+    """
+
+    def __init__(self, feat_channels: int, directions: int, radius: float, samples: int = 4, hidden: int = 16) -> None:
+        super().__init__()
+        self.directions = directions
+        self.radius = float(radius)
+        self.samples = samples
+        self.hidden = hidden
+        # Deformable-conv-style offsets of the outermost sample, (dx, dy) per direction.
+        self.offset_conv = nn.Conv2d(feat_channels, 2 * directions, 3, padding=1)
+        nn.init.zeros_(self.offset_conv.weight)
+        nn.init.zeros_(self.offset_conv.bias)
+        # GRU: gates z, r and candidate h^ from [h, x], x = [feature, depth].
+        self.init_x = nn.Conv2d(feat_channels + 1, hidden, 1)
+        self.gate_x = nn.Conv2d(feat_channels + 1, 3 * hidden, 1)
+        self.gate_h_zr = nn.Conv2d(hidden, 2 * hidden, 1, bias=False)
+        self.gate_h_c = nn.Conv2d(hidden, hidden, 1, bias=False)
+        # Depth head: three 2D convs -> (residual in normalised inverse depth, direction score).
+        self.head = nn.Sequential(
+            nn.Conv2d(hidden, 8, 3, padding=1),
+            nn.ReLU(inplace=True),
+            nn.Conv2d(8, 8, 1),
+            nn.ReLU(inplace=True),
+            nn.Conv2d(8, 2, 1),
+        )
+        angles = torch.arange(directions, dtype=torch.float32) * (2.0 * math.pi / directions)
+        self.register_buffer("unit_dirs", torch.stack([torch.cos(angles), torch.sin(angles)], dim=1), persistent=False)
+        fractions = torch.arange(samples, 0, -1, dtype=torch.float32) / samples  # outermost first
+        self.register_buffer("fractions", fractions, persistent=False)
+
+    def sample_positions(self, feature: torch.Tensor) -> torch.Tensor:
+        """Pixel offsets of every sample. Args: feature (B, C, H, W).
+
+        Returns:
+            (B, K, S, H, W, 2) offsets (dx, dy) in pixels, outermost sample first (index 0).
+        """
+        b, _, h, w = feature.shape
+        learned = self.offset_conv(feature).view(b, self.directions, 2, h, w).permute(0, 1, 3, 4, 2)
+        base = (self.unit_dirs * self.radius).to(feature.dtype).view(1, self.directions, 1, 1, 2)
+        outer = base + learned  # (B, K, H, W, 2)
+        frac = self.fractions.to(feature.dtype).view(1, 1, -1, 1, 1, 1)
+        return outer.unsqueeze(2) * frac
+
+    def forward(
+        self,
+        feature: torch.Tensor,
+        depth_up: torch.Tensor,
+        d_min: torch.Tensor,
+        d_max: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Args:
+            feature: (B, C, H, W) reference feature at this level.
+            depth_up: (B, 1, H, W) previous-level depth upsampled to this level.
+            d_min, d_max: (B,).
+
+        Returns:
+            speculative depth (B, 1, H, W), candidate depths (B, K, H, W), direction
+            probabilities (B, K, H, W).
+        """
+        b, c, h, w = feature.shape
+        norm_depth = _to_normalised_inverse(depth_up, d_min, d_max)  # (B,1,H,W)
+        offsets = self.sample_positions(feature)  # (B,K,S,H,W,2)
+        ys, xs = torch.meshgrid(
+            torch.arange(h, device=feature.device, dtype=feature.dtype),
+            torch.arange(w, device=feature.device, dtype=feature.dtype),
+            indexing="ij",
+        )
+        # The 1x1-conv GRU runs on a (pixels, channels) matrix: the same arithmetic as the convs,
+        # with contiguous per-pixel channel vectors (fast on CPU, fine on GPU).
+        n_pix = b * h * w
+        feat_rows = feature.permute(0, 2, 3, 1).reshape(n_pix, c)
+
+        feat_cols = slice(0, c)
+        # Feature contribution to the gates, once for all steps and directions.
+        fx_gates = F.linear(feat_rows, self.gate_x.weight[:, feat_cols, 0, 0], self.gate_x.bias)
+        fx_init = F.linear(feat_rows, self.init_x.weight[:, feat_cols, 0, 0], self.init_x.bias)
+        w_gate_d = self.gate_x.weight[:, c, 0, 0]
+        w_init_d = self.init_x.weight[:, c, 0, 0]
+        w_h_zr = self.gate_h_zr.weight[:, :, 0, 0]
+        w_h_c = self.gate_h_c.weight[:, :, 0, 0]
+        hd = self.hidden
+        outs = []
+        # One direction at a time: memory holds a single hidden state, not K of them.
+        for k in range(self.directions):
+            gx = (xs + offsets[:, k, ..., 0]) * (2.0 / max(w - 1, 1)) - 1.0
+            gy = (ys + offsets[:, k, ..., 1]) * (2.0 / max(h - 1, 1)) - 1.0
+            grid = torch.stack([gx, gy], dim=-1).view(b, self.samples * h, w, 2)
+            sampled = F.grid_sample(norm_depth, grid, mode="bilinear", padding_mode="border", align_corners=True)
+            # (S, N, 1): step-major columns of sampled normalised inverse depth.
+            sampled = sampled.view(b, self.samples, h * w).permute(1, 0, 2).reshape(self.samples, n_pix, 1)
+            hid = torch.tanh(torch.addcmul(fx_init, sampled[0], w_init_d))
+            for step in range(1, self.samples):
+                gates = torch.addcmul(fx_gates, sampled[step], w_gate_d)
+                zr = torch.sigmoid(gates[:, : 2 * hd] + F.linear(hid, w_h_zr))
+                z, r = zr[:, :hd], zr[:, hd:]
+                cand = torch.tanh(gates[:, 2 * hd :] + F.linear(r * hid, w_h_c))
+                hid = torch.lerp(hid, cand, z)
+            hid_map = hid.view(b, h, w, hd).permute(0, 3, 1, 2)
+            outs.append(self.head(hid_map))
+        out = torch.stack(outs, dim=1)  # (B, K, 2, H, W)
+        cand_norm = (norm_depth + out[:, :, 0]).clamp(0.0, 1.0)  # (B,K,H,W)
+        scores = out[:, :, 1]
+        prob = torch.softmax(scores, dim=1)
+        idx = scores.max(dim=1, keepdim=True).indices
+        hard = torch.gather(cand_norm, 1, idx)
+        if torch.is_grad_enabled():
+            soft = (prob * cand_norm).sum(dim=1, keepdim=True)
+            hard = hard + soft - soft.detach()
+        spec = _from_normalised_inverse(hard, d_min, d_max)
+        candidates = _from_normalised_inverse(cand_norm, d_min, d_max)
+        return spec, candidates, prob

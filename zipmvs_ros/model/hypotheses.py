@@ -1,0 +1,100 @@
+"""Depth hypotheses: uniform inverse depth at level 3, Differentiable Depth Range (DDR) below.
+
+All depth tensors are z-depth; ``d_min``/``d_max`` are per batch element, shape (B,).
+"""
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from zipmvs_ros.model.layers import ConvBnReLU
+
+
+def _bcast(x: torch.Tensor, ndim: int) -> torch.Tensor:
+    """(B,) -> (B, 1, ..., 1) with ``ndim`` dims."""
+    return x.reshape(-1, *([1] * (ndim - 1)))
+
+
+def uniform_inverse_hypotheses(
+    d_min: torch.Tensor, d_max: torch.Tensor, num: int, hw: tuple[int, int]
+) -> torch.Tensor:
+    """Level-3 hypotheses: ``num`` depths uniform in inverse depth from d_min to d_max.
+
+    Args:
+        d_min, d_max: (B,) depth bounds.
+        num: number of hypotheses D.
+        hw: (H, W) of the level.
+
+    Returns:
+        (B, D, H, W) depths, increasing along D (first = d_min, last = d_max).
+    """
+    steps = torch.linspace(0.0, 1.0, num, device=d_min.device, dtype=d_min.dtype)
+    inv_near = 1.0 / d_min.reshape(-1, 1)
+    inv_far = 1.0 / d_max.reshape(-1, 1)
+    inv = inv_near + (inv_far - inv_near) * steps  # (B, D)
+    return (1.0 / inv)[:, :, None, None].expand(-1, -1, hw[0], hw[1]).contiguous()
+
+
+def central_dense_offsets(n: int, device: torch.device | None = None, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    """Central-Densely offsets o_s = sign(x_s) * x_s^2 for x_s = linspace(-1, 1, n). Shape (n,)."""
+    x = torch.linspace(-1.0, 1.0, n, device=device, dtype=dtype)
+    return torch.sign(x) * x * x
+
+
+class ARNet(nn.Module):
+    """Adaptive Range Network: confidence (B,1,H,W) -> coefficient map A (B,1,H,W), clamped.
+
+    Three Conv-BN-ReLU blocks and a final conv, channels 1 -> 8 -> 16 -> 8 -> 1, kernel 3.
+    """
+
+    def __init__(self, zeta_min: float = 0.5, zeta_max: float = 5.0) -> None:
+        super().__init__()
+        self.zeta_min = zeta_min
+        self.zeta_max = zeta_max
+        self.body = nn.Sequential(ConvBnReLU(1, 8), ConvBnReLU(8, 16), ConvBnReLU(16, 8))
+        self.head = nn.Conv2d(8, 1, 3, padding=1)
+        # Start near A = 1 (the interval theta * range) so training begins from the paper's prior.
+        nn.init.zeros_(self.head.weight)
+        nn.init.constant_(self.head.bias, 1.0)
+
+    def forward(self, confidence: torch.Tensor) -> torch.Tensor:
+        return self.head(self.body(confidence)).clamp(self.zeta_min, self.zeta_max)
+
+
+class DifferentiableDepthRange(nn.Module):
+    """DDR for one level: n CD-spaced hypotheses around the upsampled previous depth.
+
+    inverse d_s = 1 / U(D_{l+1}) + theta_l * (1/d_min - 1/d_max) * A_l * o_s, clamped to the
+    inverse range so every hypothesis lies in [d_min, d_max].
+    """
+
+    def __init__(self, num: int, theta_init: float, zeta_min: float, zeta_max: float) -> None:
+        super().__init__()
+        self.num = num
+        self.theta = nn.Parameter(torch.tensor(float(theta_init)))
+        self.arnet = ARNet(zeta_min, zeta_max)
+        self.register_buffer("offsets", central_dense_offsets(num), persistent=False)
+
+    def forward(
+        self,
+        depth_up: torch.Tensor,
+        confidence_up: torch.Tensor,
+        d_min: torch.Tensor,
+        d_max: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Args:
+            depth_up: (B, 1, H, W) previous-level depth, bilinearly upsampled to this level.
+            confidence_up: (B, 1, H, W) previous-level confidence, upsampled.
+            d_min, d_max: (B,).
+
+        Returns:
+            hypotheses (B, n, H, W) depths, and the coefficient map A (B, 1, H, W).
+        """
+        coeff = self.arnet(confidence_up)
+        inv_near = _bcast(1.0 / d_min, 4)
+        inv_far = _bcast(1.0 / d_max, 4)
+        inv_center = 1.0 / depth_up.clamp_min(1e-6)
+        offsets = self.offsets.to(depth_up.dtype).reshape(1, -1, 1, 1)
+        inv = inv_center + self.theta * (inv_near - inv_far) * coeff * offsets
+        inv = torch.maximum(torch.minimum(inv, inv_near), inv_far)
+        return 1.0 / inv, coeff

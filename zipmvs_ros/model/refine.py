@@ -1,0 +1,46 @@
+"""Residual depth refinement (identical to PatchmatchNet's): 1/2-resolution depth -> full size."""
+from __future__ import annotations
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from zipmvs_ros.model.layers import ConvBnReLU
+
+
+class DepthRefinement(nn.Module):
+    """Predicts a residual on the normalised, nearest-upsampled depth from the full-res image."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.image_branch = ConvBnReLU(3, 8)
+        self.depth_branch = nn.Sequential(ConvBnReLU(1, 8), ConvBnReLU(8, 8))
+        self.depth_up = nn.Sequential(
+            nn.ConvTranspose2d(8, 8, 3, stride=2, padding=1, output_padding=1, bias=False),
+            nn.BatchNorm2d(8),
+            nn.ReLU(inplace=True),
+        )
+        self.fuse = ConvBnReLU(16, 8)
+        self.residual = nn.Conv2d(8, 1, 3, padding=1)
+
+    def forward(self, image: torch.Tensor, depth: torch.Tensor, d_min: torch.Tensor, d_max: torch.Tensor) -> torch.Tensor:
+        """Args:
+            image: (B, 3, H, W) reference image in [0, 1].
+            depth: (B, 1, h, w) level-1 depth, h = ceil(H / 2).
+            d_min, d_max: (B,).
+
+        Returns:
+            (B, 1, H, W) refined depth.
+        """
+        h, w = image.shape[2:]
+        lo = d_min.view(-1, 1, 1, 1)
+        span = (d_max - d_min).view(-1, 1, 1, 1)
+        norm = (depth - lo) / span
+        up = self.depth_up(self.depth_branch(norm))[:, :, :h, :w]
+        if up.shape[2:] != (h, w):
+            up = F.interpolate(up, size=(h, w), mode="nearest")
+        res = self.residual(self.fuse(torch.cat([up, self.image_branch(image)], dim=1)))
+        norm_up = F.interpolate(norm, scale_factor=2, mode="nearest")[:, :, :h, :w]
+        if norm_up.shape[2:] != (h, w):
+            norm_up = F.interpolate(norm, size=(h, w), mode="nearest")
+        return (norm_up + res) * span + lo

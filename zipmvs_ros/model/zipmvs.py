@@ -1,0 +1,251 @@
+"""ZipMVS: wiring of the feature pyramid, hypotheses, cost volumes, regularisers and refinement.
+
+Inputs (view 0 is the reference):
+    images (B, V, 3, H, W) float in [0, 1], RGB;
+    intrinsics (B, V, 3, 3) at the input resolution (pixel centres at integer coordinates);
+    world_T_cam (B, V, 4, 4) camera optical frame -> world;
+    depth_min, depth_max (B,) z-depth bounds.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from zipmvs_ros.core.errors import InputError
+from zipmvs_ros.model.config import ZipMVSConfig
+from zipmvs_ros.model.cost_volume import (
+    ViewWeightNet,
+    chunk_size,
+    group_correlation,
+    level_intrinsics,
+    make_geometry,
+    warp_features,
+)
+from zipmvs_ros.model.fpn import FeaturePyramid
+from zipmvs_ros.model.gds import DepthSpeculator
+from zipmvs_ros.model.hypotheses import DifferentiableDepthRange, uniform_inverse_hypotheses
+from zipmvs_ros.model.refine import DepthRefinement
+from zipmvs_ros.model.regression import hypothesis_confidence, regress_depth
+from zipmvs_ros.model.regularization import CostRegularization
+
+SourceFeatures = Callable[[int, int], torch.Tensor]
+
+
+@dataclass
+class LevelOutput:
+    """Results of one level (all at that level's resolution h x w).
+
+    Attributes:
+        depth: (B, 1, h, w) regressed depth.
+        confidence: (B, 1, h, w).
+        hypotheses: (B, D, h, w) depths the cost volume was built on (sorted increasing at 2, 1).
+        probability: (B, D, h, w).
+        speculative: (B, 1, h, w) GDS depth (levels 2, 1 with GDS on), else None.
+        range_coefficient: (B, 1, h, w) ARNet's A_l (levels 2, 1), else None.
+    """
+
+    depth: torch.Tensor
+    confidence: torch.Tensor
+    hypotheses: torch.Tensor
+    probability: torch.Tensor
+    speculative: torch.Tensor | None = None
+    range_coefficient: torch.Tensor | None = None
+
+
+@dataclass
+class ZipMVSOutput:
+    """Final outputs: depth (B, 1, H, W) refined, confidence (B, 1, H, W), and every level."""
+
+    depth: torch.Tensor
+    confidence: torch.Tensor
+    levels: dict[int, LevelOutput] = field(default_factory=dict)
+
+
+class ZipMVS(nn.Module):
+    """The ZipMVS network, built from a ZipMVSConfig. Weights are loaded separately."""
+
+    def __init__(self, config: ZipMVSConfig | None = None) -> None:
+        super().__init__()
+        self.config = config or ZipMVSConfig()
+        cfg = self.config
+        self.fpn = FeaturePyramid(cfg.feature_channels)
+        self.view_weights = ViewWeightNet(cfg.groups[2], cfg.view_weight_channels)
+        reg_in = {lvl: (1 if cfg.group_reduction == "mean" else cfg.groups[lvl - 1]) for lvl in (1, 2, 3)}
+        self.regularizers = nn.ModuleDict(
+            {
+                str(lvl): CostRegularization(reg_in[lvl], cfg.regularizer_channels, full_downsampling=(lvl == 3))
+                for lvl in (1, 2, 3)
+            }
+        )
+        self.ddr = nn.ModuleDict(
+            {
+                str(lvl): DifferentiableDepthRange(
+                    cfg.ddr_hypotheses[2 - lvl], cfg.theta_init[2 - lvl], cfg.zeta_min, cfg.zeta_max
+                )
+                for lvl in (2, 1)
+            }
+        )
+        self.gds = nn.ModuleDict()
+        if cfg.use_gds:
+            for lvl in (2, 1):
+                self.gds[str(lvl)] = DepthSpeculator(
+                    cfg.feature_channels[lvl - 1],
+                    cfg.gds_directions[2 - lvl],
+                    cfg.gds_radius[2 - lvl],
+                    cfg.gds_samples,
+                    cfg.gds_hidden,
+                )
+        self.refine = DepthRefinement()
+
+    # ------------------------------------------------------------------ helpers
+    @staticmethod
+    def _check_inputs(
+        images: torch.Tensor,
+        intrinsics: torch.Tensor,
+        world_T_cam: torch.Tensor,
+        depth_min: torch.Tensor,
+        depth_max: torch.Tensor,
+    ) -> None:
+        if images.dim() != 5 or images.shape[2] != 3:
+            raise InputError(f"images must be (B, V, 3, H, W), got {tuple(images.shape)}")
+        b, v = images.shape[:2]
+        if v < 2:
+            raise InputError(f"need a reference and at least one source view, got V={v}")
+        if tuple(intrinsics.shape) != (b, v, 3, 3):
+            raise InputError(f"intrinsics must be ({b}, {v}, 3, 3), got {tuple(intrinsics.shape)}")
+        if tuple(world_T_cam.shape) != (b, v, 4, 4):
+            raise InputError(f"world_T_cam must be ({b}, {v}, 4, 4), got {tuple(world_T_cam.shape)}")
+        if depth_min.shape != (b,) or depth_max.shape != (b,):
+            raise InputError(f"depth_min/depth_max must be ({b},)")
+        if not bool(((depth_min > 0) & (depth_max > depth_min)).all()):
+            raise InputError("need 0 < depth_min < depth_max for every batch element")
+        if min(images.shape[3:]) < 16:
+            raise InputError(f"images must be at least 16 x 16 pixels, got {tuple(images.shape[3:])}")
+
+    def _source_features(self, images: torch.Tensor) -> SourceFeatures:
+        """Return f(source_index, level) -> (B, C_l, h_l, w_l) per the config's cache mode."""
+        n_src = images.shape[1] - 1
+        if self.config.source_features == "cache":
+            cache = [self.fpn(images[:, i + 1]) for i in range(n_src)]
+            return lambda i, level: cache[i][level]
+        return lambda i, level: self.fpn(images[:, i + 1])[level]
+
+    def _aggregate(
+        self,
+        level: int,
+        ref_feature: torch.Tensor,
+        hypotheses: torch.Tensor,
+        src_features: SourceFeatures,
+        Ks: torch.Tensor,
+        src_T_ref: torch.Tensor,
+        view_weights: list[torch.Tensor] | None,
+    ) -> tuple[torch.Tensor, list[torch.Tensor]]:
+        """Incremental weighted aggregation over source views (running sums: memory flat in N).
+
+        Returns:
+            cost (B, C_cost, D, h, w) and the per-source view weights (B, 1, h, w) used.
+        """
+        cfg = self.config
+        groups = cfg.groups[level - 1]
+        b, d, h, w = hypotheses.shape
+        K_l = level_intrinsics(Ks, level)
+        step = chunk_size(ref_feature.shape[1], (h, w), b, cfg.warp_chunk_mb)
+        weighted_sum: torch.Tensor | None = None
+        weight_sum: torch.Tensor | None = None
+        used_weights: list[torch.Tensor] = []
+        for i in range(src_T_ref.shape[1]):
+            src = src_features(i, level)
+            geom = make_geometry(K_l[:, 0], K_l[:, i + 1], src_T_ref[:, i], (h, w), tuple(src.shape[2:]))
+            parts: list[torch.Tensor] = []
+            weight: torch.Tensor | None = None
+            for start in range(0, d, step):
+                warped = warp_features(src, geom, hypotheses[:, start : start + step])
+                corr = group_correlation(ref_feature, warped, groups)
+                del warped
+                if view_weights is None:
+                    wpart = self.view_weights(corr)
+                    weight = wpart if weight is None else torch.maximum(weight, wpart)
+                parts.append(corr.mean(dim=1, keepdim=True) if cfg.group_reduction == "mean" else corr)
+                del corr
+            volume = parts[0] if len(parts) == 1 else torch.cat(parts, dim=2)
+            del parts
+            if view_weights is not None:
+                weight = F.interpolate(view_weights[i], size=(h, w), mode="bilinear", align_corners=False)
+            assert weight is not None  # set by either branch above
+            used_weights.append(weight)
+            contrib = volume * weight.unsqueeze(2)
+            del volume
+            if weighted_sum is None:
+                weighted_sum, weight_sum = contrib, weight
+            else:
+                weighted_sum += contrib
+                weight_sum = weight_sum + weight
+            del contrib
+        assert weighted_sum is not None and weight_sum is not None
+        return weighted_sum / weight_sum.clamp_min(1e-6).unsqueeze(2), used_weights
+
+    def _regress(self, level: int, cost: torch.Tensor, hypotheses: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        logits = self.regularizers[str(level)](cost)
+        prob = torch.softmax(logits, dim=1)
+        depth = regress_depth(prob, hypotheses)
+        conf = hypothesis_confidence(prob, hypotheses, depth, self.config.confidence_neighbours)
+        return depth, conf, prob
+
+    # ------------------------------------------------------------------ forward
+    def forward(
+        self,
+        images: torch.Tensor,
+        intrinsics: torch.Tensor,
+        world_T_cam: torch.Tensor,
+        depth_min: torch.Tensor,
+        depth_max: torch.Tensor,
+    ) -> ZipMVSOutput:
+        """Estimate the reference view's depth. Shapes in the module docstring.
+
+        Returns:
+            ZipMVSOutput with depth/confidence (B, 1, H, W) and per-level outputs.
+        """
+        self._check_inputs(images, intrinsics, world_T_cam, depth_min, depth_max)
+        cfg = self.config
+        d_min = depth_min.float()
+        d_max = depth_max.float()
+        poses = world_T_cam.double()
+        src_T_ref = (torch.linalg.inv(poses[:, 1:]) @ poses[:, :1]).float()  # (B, V-1, 4, 4)
+        Ks = intrinsics.float()
+
+        ref_feats = self.fpn(images[:, 0])
+        src_features = self._source_features(images)
+        levels: dict[int, LevelOutput] = {}
+
+        # Level 3: uniform inverse-depth sweep; view weights computed here and reused below.
+        f3 = ref_feats[3]
+        hyp = uniform_inverse_hypotheses(d_min, d_max, cfg.coarse_hypotheses, tuple(f3.shape[2:]))
+        cost, weights = self._aggregate(3, f3, hyp, src_features, Ks, src_T_ref, None)
+        depth, conf, prob = self._regress(3, cost, hyp)
+        del cost
+        levels[3] = LevelOutput(depth, conf, hyp, prob)
+
+        for level in (2, 1):
+            feat = ref_feats[level]
+            size = tuple(feat.shape[2:])
+            depth_up = F.interpolate(depth, size=size, mode="bilinear", align_corners=False)
+            conf_up = F.interpolate(conf, size=size, mode="bilinear", align_corners=False)
+            hyp, coeff = self.ddr[str(level)](depth_up, conf_up, d_min, d_max)
+            spec = None
+            if cfg.use_gds:
+                spec, _, _ = self.gds[str(level)](feat, depth_up, d_min, d_max)
+                hyp = torch.cat([hyp, spec], dim=1)
+            hyp = hyp.sort(dim=1).values
+            cost, _ = self._aggregate(level, feat, hyp, src_features, Ks, src_T_ref, weights)
+            depth, conf, prob = self._regress(level, cost, hyp)
+            del cost
+            levels[level] = LevelOutput(depth, conf, hyp, prob, spec, coeff)
+
+        full = self.refine(images[:, 0], depth, d_min, d_max)
+        full = torch.maximum(torch.minimum(full, d_max.view(-1, 1, 1, 1)), d_min.view(-1, 1, 1, 1))
+        conf_full = F.interpolate(conf, size=full.shape[2:], mode="nearest")
+        return ZipMVSOutput(depth=full, confidence=conf_full, levels=levels)
