@@ -306,3 +306,15 @@ def test_compressed_bag_round_trip(tmp_path: Path) -> None:
         np.testing.assert_array_equal(a.image, b.image)
     decoded = [m for m in read_ros2_messages(str(mcap_file)) if m.channel.topic == "/camera/image_raw"]
     assert [m.log_time_ns for m in decoded] == [f.stamp_ns for f in frames]
+
+
+def test_metadata_version_8(tmp_path: Path) -> None:
+    with bags.BagWriter(tmp_path / "v8", version=8) as bag:
+        bag.write_pose("/p", np.eye(4), T0)
+        bag.write(bags.INFO_TOPIC, bags.make_string_msg(bag.ts, "{}"), T0, latched=True)
+    assert "version: 8" in (tmp_path / "v8" / "metadata.yaml").read_text()
+    topics = bags.read_bag_info(tmp_path / "v8").topics
+    assert topics[bags.INFO_TOPIC].qos[0].durability == QosDurability.TRANSIENT_LOCAL
+    assert [r.topic for r in bags.iter_bag(tmp_path / "v8")] == ["/p", bags.INFO_TOPIC]
+    with pytest.raises(BagError, match="version 8 or 9"):
+        bags.BagWriter(tmp_path / "v7", version=7)
