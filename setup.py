@@ -39,6 +39,13 @@ setup(
         "console_scripts": [
             "zipmvs-demo = zipmvs_ros.tools.demo:main",
             "zipmvs-bench = zipmvs_ros.tools.bench:main",
+            "zipmvs-train = zipmvs_ros.tools.train:main",
+            "zipmvs-eval = zipmvs_ros.tools.evaluate:main",
+            "zipmvs-make-bag = zipmvs_ros.tools.make_bag:main",
+            "zipmvs-replay = zipmvs_ros.tools.replay:main",
+            "zipmvs-reconstruct = zipmvs_ros.tools.reconstruct:main",
+            "zipmvs-node = zipmvs_ros.ros.node:main",
+            "zipmvs_node = zipmvs_ros.ros.node:main",
         ],
     },
 )

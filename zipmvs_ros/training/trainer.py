@@ -1,0 +1,206 @@
+"""Training loop: Adam, the scaled paper schedule, resumable checkpoints, logs, validation."""
+from __future__ import annotations
+
+import json
+import logging
+import math
+import random
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Iterator
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Dataset
+
+from zipmvs_ros.core.errors import CheckpointError, ConfigError
+from zipmvs_ros.model.checkpoint import read_checkpoint, save_checkpoint
+from zipmvs_ros.model.config import ZipMVSConfig
+from zipmvs_ros.model.zipmvs import ZipMVS
+from zipmvs_ros.training.loss import LossWeights, zipmvs_loss
+from zipmvs_ros.training.metrics import depth_metrics
+from zipmvs_ros.training.schedule import PAPER_EPOCHS, learning_rate
+
+LOG = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class TrainSettings:
+    """Everything that defines a training run (written into the log and the checkpoint)."""
+
+    steps: int = 2000
+    batch_size: int = 2
+    lr: float = 1e-3
+    seed: int = 0
+    device: str = "cpu"
+    threads: int = 0  # 0: leave torch's default
+    workers: int = 1
+    checkpoint_every: int = 100
+    validate_every: int = 0  # 0: once per scaled epoch (steps / 24)
+    grad_clip: float = 5.0
+    loss_weights: LossWeights = field(default_factory=LossWeights)
+
+    def validate(self) -> None:
+        if self.steps < 1 or self.batch_size < 1:
+            raise ConfigError("steps and batch_size must be >= 1")
+        if not self.lr > 0:
+            raise ConfigError("lr must be positive")
+
+
+def seed_everything(seed: int) -> None:
+    """Seed python, numpy and torch RNGs."""
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+def _to_device(batch: dict[str, torch.Tensor], device: torch.device) -> dict[str, torch.Tensor]:
+    return {k: v.to(device) for k, v in batch.items()}
+
+
+def _forward(model: ZipMVS, batch: dict[str, torch.Tensor]) -> Any:
+    return model(
+        batch["images"], batch["intrinsics"], batch["world_T_cam"].double(), batch["depth_min"], batch["depth_max"]
+    )
+
+
+def evaluate_dataset(model: ZipMVS, dataset: Dataset, device: torch.device, conf_threshold: float = 0.5) -> dict[str, float]:
+    """Mean per-pixel metrics of the refined depth over a dataset (eval mode, no grad)."""
+    model.eval()
+    preds, gts, confs = [], [], []
+    with torch.inference_mode():
+        for i in range(len(dataset)):  # type: ignore[arg-type]
+            sample = dataset[i]
+            batch = _to_device({k: v.unsqueeze(0) for k, v in sample.items()}, device)
+            out = _forward(model, batch)
+            preds.append(out.depth[0, 0].cpu().numpy())
+            confs.append(out.confidence[0, 0].cpu().numpy())
+            gt = sample["depth_gt"].numpy().copy()
+            gt[~sample["mask"].numpy()] = np.nan
+            gts.append(gt)
+    return depth_metrics(np.stack(preds), np.stack(gts), confidence=np.stack(confs), conf_threshold=conf_threshold)
+
+
+def _infinite(loader: DataLoader) -> Iterator[dict[str, torch.Tensor]]:
+    while True:
+        yield from loader
+
+
+class Trainer:
+    """Runs and resumes a training job writing into ``run_dir``.
+
+    Files: checkpoint.pt (resumable: weights, optimizer, step), train_log.jsonl (one record per
+    step with loss per level), val_log.jsonl (validation metrics per scaled epoch),
+    settings.json.
+    """
+
+    def __init__(
+        self,
+        run_dir: str | Path,
+        train_set: Dataset,
+        val_set: Dataset | None,
+        settings: TrainSettings,
+        model_config: ZipMVSConfig | None = None,
+        init_weights: str | Path | None = None,
+        metadata: dict[str, Any] | None = None,
+    ) -> None:
+        settings.validate()
+        self.run_dir = Path(run_dir)
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        self.settings = settings
+        self.train_set = train_set
+        self.val_set = val_set
+        self.device = torch.device(settings.device)
+        self.metadata = dict(metadata or {})
+        if settings.threads > 0:
+            torch.set_num_threads(settings.threads)
+        seed_everything(settings.seed)
+        self.model = ZipMVS(model_config or ZipMVSConfig()).to(self.device)
+        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=settings.lr)
+        self.step = 0
+        ckpt = self.run_dir / "checkpoint.pt"
+        if ckpt.is_file():
+            self._resume(ckpt)
+        elif init_weights is not None:
+            payload = read_checkpoint(init_weights)
+            self.model.load_state_dict(payload["state_dict"], strict=True)
+            LOG.info("initialised from %s", init_weights)
+        (self.run_dir / "settings.json").write_text(
+            json.dumps({"settings": asdict(settings), "model": self.model.config.to_dict(), "metadata": self.metadata}, indent=2)
+        )
+
+    def _resume(self, path: Path) -> None:
+        payload = read_checkpoint(path)
+        if ZipMVSConfig.from_dict(payload["config"]) != self.model.config:
+            raise CheckpointError(f"{path} was trained with another model config; use a new run directory")
+        self.model.load_state_dict(payload["state_dict"], strict=True)
+        if "optimizer" in payload:
+            self.optimizer.load_state_dict(payload["optimizer"])
+        self.step = int(payload.get("step", 0))
+        LOG.info("resumed %s at step %d", path, self.step)
+
+    def save(self, path: Path | None = None) -> Path:
+        meta = {**self.metadata, "step": self.step, "settings": json.loads(json.dumps(asdict(self.settings)))}
+        return save_checkpoint(
+            path or self.run_dir / "checkpoint.pt",
+            self.model,
+            metadata=meta,
+            extra={"optimizer": self.optimizer.state_dict(), "step": self.step},
+        )
+
+    def run(self, progress: bool = True) -> dict[str, float]:
+        """Train until ``settings.steps``; returns the last validation metrics (or {})."""
+        s = self.settings
+        epoch_len = max(1, math.ceil(s.steps / PAPER_EPOCHS))
+        val_every = s.validate_every or epoch_len
+        gen = torch.Generator().manual_seed(s.seed + self.step)
+        loader = DataLoader(
+            self.train_set,
+            batch_size=s.batch_size,
+            shuffle=True,
+            num_workers=s.workers,
+            drop_last=True,
+            generator=gen,
+            persistent_workers=s.workers > 0,
+        )
+        bar = None
+        if progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=s.steps, initial=self.step, desc="train", unit="it", dynamic_ncols=True)
+        last_val: dict[str, float] = {}
+        batches = _infinite(loader)
+        with open(self.run_dir / "train_log.jsonl", "a", encoding="utf-8") as log:
+            while self.step < s.steps:
+                self.model.train()
+                lr = learning_rate(self.step, s.steps, s.lr)
+                for group in self.optimizer.param_groups:
+                    group["lr"] = lr
+                batch = _to_device(next(batches), self.device)
+                t0 = time.perf_counter()
+                out = _forward(self.model, batch)
+                loss, terms = zipmvs_loss(out, batch["depth_gt"], batch["mask"], s.loss_weights)
+                self.optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                if s.grad_clip > 0:
+                    torch.nn.utils.clip_grad_norm_(self.model.parameters(), s.grad_clip)
+                self.optimizer.step()
+                self.step += 1
+                record = {"step": self.step, "lr": lr, "loss": float(loss.detach()), "time_s": time.perf_counter() - t0, **terms}
+                log.write(json.dumps(record) + "\n")
+                log.flush()
+                if bar is not None:
+                    bar.update(1)
+                    bar.set_postfix(loss=f"{record['loss']:.4f}", refined=f"{terms['refined']:.4f}")
+                if self.step % s.checkpoint_every == 0 or self.step == s.steps:
+                    self.save()
+                if self.val_set is not None and (self.step % val_every == 0 or self.step == s.steps):
+                    last_val = evaluate_dataset(self.model, self.val_set, self.device)
+                    last_val["step"] = self.step
+                    with open(self.run_dir / "val_log.jsonl", "a", encoding="utf-8") as vlog:
+                        vlog.write(json.dumps(last_val) + "\n")
+                    LOG.info("step %d validation abs_rel %.4f within_2pct %.3f", self.step, last_val["abs_rel"], last_val["within_2pct"])
+        if bar is not None:
+            bar.close()
+        return last_val
