@@ -271,7 +271,8 @@ def read_pair_file(path: str | Path) -> tuple[list[int], dict[int, list[tuple[in
             m = int(tok[0])
             srcs = [(int(tok[1 + 2 * j]), float(tok[2 + 2 * j])) for j in range(m)]
         except (ValueError, IndexError) as exc:
-            raise InputError(f"{path}:{ln_src}: expected 'n id score ...' with n pairs, got {line_src.strip()!r}") from exc
+            raise InputError(f"{path}:{ln_src}: expected 'n id score ...' with n pairs, "
+                             f"got {line_src.strip()!r}") from exc
         if len(tok) != 1 + 2 * m:
             raise InputError(f"{path}:{ln_src}: {len(tok) - 1} values for {m} (id, score) pairs")
         ids.append(vid)
@@ -328,7 +329,8 @@ def compute_pairs(frames: Sequence[Frame], n_best: int = 10, n_points: int = 600
             inside = (zj > 0) & (uj >= -0.5) & (uj <= w - 0.5) & (vj >= -0.5) & (vj <= h - 0.5)
             a = pts[inside] - centers[i]
             b = pts[inside] - centers[j]
-            cosang = np.einsum("ij,ij->i", a, b) / np.maximum(np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1), 1e-12)
+            norms = np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1)
+            cosang = np.einsum("ij,ij->i", a, b) / np.maximum(norms, 1e-12)
             theta = np.degrees(np.arccos(np.clip(cosang, -1.0, 1.0)))
             sig = np.where(theta <= theta0_deg, sigma1, sigma2)
             scores.append((j, float(np.sum(np.exp(-((theta - theta0_deg) ** 2) / (2 * sig ** 2))))))

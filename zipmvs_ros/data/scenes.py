@@ -315,10 +315,10 @@ def build_object(rng: np.random.Generator, photos: PhotoLibrary) -> tuple[Scene,
         elif kind == "cylinder":
             r = rng.uniform(0.015, 0.07)
             hl = rng.uniform(0.03, 0.14)
-            R = np.eye(3) if rng.random() < 0.7 else rotation([1, 0, 0], np.pi / 2) @ rotation([0, 1, 0], rng.uniform(0, np.pi))
-            zc = hl if np.allclose(R, np.eye(3)) else r
-            prims.append(Cylinder(pose(rotation([0, 0, 1], rng.uniform(0, np.pi)) @ R, [xy[0], xy[1], zc]), mat,
-                                  radius=r, half_length=hl))
+            upright = rng.random() < 0.7
+            R = np.eye(3) if upright else rotation([1, 0, 0], np.pi / 2)  # standing or lying on its side
+            R = rotation([0, 0, 1], rng.uniform(0, np.pi)) @ R
+            prims.append(Cylinder(pose(R, [xy[0], xy[1], hl if upright else r]), mat, radius=r, half_length=hl))
         else:
             half = rng.uniform(0.06, 0.15)
             k = int(rng.integers(1, 4))
