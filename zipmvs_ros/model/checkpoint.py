@@ -46,6 +46,7 @@ def save_checkpoint(path: str | Path, model: ZipMVS, metadata: dict[str, Any] | 
     os.close(fd)
     try:
         torch.save(payload, tmp)
+        os.chmod(tmp, 0o644)  # mkstemp creates 0600; weights are meant to be shared
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):

@@ -1,0 +1,169 @@
+"""DepthEstimator: the one per-view pipeline behind the node, the offline tool, eval and bench.
+
+Frames in (reference + sources, any resolution), depth + confidence out at the inference
+resolution chosen by the memory planner, with the intrinsics at that resolution.
+"""
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
+
+import cv2
+import numpy as np
+import torch
+
+from zipmvs_ros.core.camera import scale_intrinsics
+from zipmvs_ros.core.errors import ConfigError, InputError, MemoryBudgetError
+from zipmvs_ros.core.frame import Frame
+from zipmvs_ros.core.memory import MemoryCoefficients, MemoryPlanner, calibrate, calibration_key, load_shipped_coefficients
+from zipmvs_ros.core.memory_probe import measure_peak
+from zipmvs_ros.model.checkpoint import load_model
+from zipmvs_ros.model.inference import DTYPES, predict
+from zipmvs_ros.model.zipmvs import ZipMVS
+
+LOG = logging.getLogger(__name__)
+
+
+@dataclass
+class DepthResult:
+    """Output for one reference frame.
+
+    Attributes:
+        depth: (h, w) float32 z-depth in the input's units, NaN where the network has none.
+        confidence: (h, w) float32 in [0, 1].
+        K: (3, 3) intrinsics at (h, w).
+        hw: inference resolution (h, w).
+        runtime_s: wall time of the network call (resize and copies included).
+        peak_mb: measured peak torch allocation of the call (None unless measured).
+    """
+
+    depth: np.ndarray
+    confidence: np.ndarray
+    K: np.ndarray
+    hw: tuple[int, int]
+    runtime_s: float
+    peak_mb: float | None = None
+
+    def resized(self, hw: tuple[int, int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Depth and confidence resized (nearest, no mixing across depth edges) and K for ``hw``."""
+        if tuple(hw) == tuple(self.hw):
+            return self.depth, self.confidence, self.K
+        size = (int(hw[1]), int(hw[0]))
+        depth = cv2.resize(self.depth, size, interpolation=cv2.INTER_NEAREST)
+        conf = cv2.resize(self.confidence, size, interpolation=cv2.INTER_NEAREST)
+        return depth, conf, scale_intrinsics(self.K, self.hw, hw)
+
+
+def resize_frame(frame: Frame, hw: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """Frame image as float32 (3, h, w) in [0, 1] and its K at ``hw``."""
+    if frame.hw == tuple(hw):
+        img = frame.image
+    else:
+        shrink = hw[0] < frame.hw[0]
+        img = cv2.resize(frame.image, (hw[1], hw[0]), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+    chw = np.ascontiguousarray(img.transpose(2, 0, 1), dtype=np.float32) / 255.0
+    return chw, scale_intrinsics(frame.K, frame.hw, hw)
+
+
+class DepthEstimator:
+    """Runs ZipMVS on posed frames under a memory budget.
+
+    Args:
+        model: a ZipMVS network (eval mode is set here).
+        device: torch device to run on.
+        dtype: "fp32", or "fp16"/"bf16" on CUDA.
+        max_memory_mb: peak budget for one forward; None for no cap.
+        inference_hw: fixed inference size (H, W); None lets the planner choose.
+        max_dim: cap of the long side when the planner chooses (None: the image's size).
+        coefficients: memory model; None loads the shipped calibration for this device, or
+            measures one when ``calibrate_if_missing`` (e.g. on a CUDA device).
+        measure_memory: also measure each call's peak (CUDA cheap; CPU runs the profiler).
+    """
+
+    def __init__(
+        self,
+        model: ZipMVS,
+        device: str | torch.device = "cpu",
+        dtype: str = "fp32",
+        max_memory_mb: float | None = None,
+        inference_hw: tuple[int, int] | None = None,
+        max_dim: int | None = None,
+        coefficients: MemoryCoefficients | None = None,
+        calibrate_if_missing: bool = True,
+        measure_memory: bool = False,
+    ) -> None:
+        if dtype not in DTYPES:
+            raise ConfigError(f"dtype must be one of {sorted(DTYPES)}, got {dtype!r}")
+        self.device = torch.device(device)
+        if self.device.type == "cuda" and not torch.cuda.is_available():
+            raise ConfigError("device is cuda but CUDA is not available; use device=cpu")
+        if dtype != "fp32" and self.device.type != "cuda":
+            raise ConfigError(f"dtype {dtype} needs a CUDA device")
+        if inference_hw is not None and min(inference_hw) < 16:
+            raise ConfigError(f"inference size must be at least 16x16, got {inference_hw}")
+        self.model = model.to(self.device).eval()
+        self.dtype = dtype
+        self.inference_hw = tuple(inference_hw) if inference_hw is not None else None
+        self.max_dim = max_dim
+        self.measure_memory = measure_memory
+        key = calibration_key(self.device, dtype, model.config.source_features)
+        if coefficients is None:
+            coefficients = load_shipped_coefficients(key)
+        if coefficients is None:
+            if not calibrate_if_missing:
+                raise ConfigError(f"no memory calibration for {key}; run zipmvs-bench --calibrate")
+            coefficients, _ = calibrate(self.model, self.device, dtype)
+        self.planner = MemoryPlanner(coefficients, max_memory_mb)
+
+    @classmethod
+    def from_weights(cls, weights: str | Path | None = None, device: str = "cpu", source_features: str | None = None, **kwargs: object) -> "DepthEstimator":
+        """Load a checkpoint (default: shipped weights) and build the estimator."""
+        overrides = {"source_features": source_features} if source_features else None
+        return cls(load_model(weights, device, overrides), device=device, **kwargs)  # type: ignore[arg-type]
+
+    def plan(self, image_hw: tuple[int, int], n_views: int) -> tuple[int, int]:
+        """Inference size for images of ``image_hw`` with ``n_views`` views (MemoryBudgetError if none fits)."""
+        if self.inference_hw is not None:
+            if self.planner.max_memory_mb is not None:
+                need = self.planner.predict_mb(self.inference_hw, n_views)
+                if need > self.planner.max_memory_mb * self.planner.headroom:
+                    raise MemoryBudgetError(
+                        f"inference size {self.inference_hw} needs about {need:.0f} MB > max_memory_mb="
+                        f"{self.planner.max_memory_mb:g}; lower the size or raise the budget"
+                    )
+            return self.inference_hw  # type: ignore[return-value]
+        return self.planner.plan(image_hw, n_views, self.max_dim)
+
+    def estimate(self, ref: Frame, sources: Sequence[Frame], depth_min: float, depth_max: float) -> DepthResult:
+        """Depth of ``ref`` from ``sources`` (best first) within [depth_min, depth_max]."""
+        if not sources:
+            raise InputError("need at least one source frame")
+        if not (np.isfinite(depth_min) and np.isfinite(depth_max) and 0 < depth_min < depth_max):
+            raise InputError(f"need 0 < depth_min < depth_max, got {depth_min}, {depth_max}")
+        frames = [ref, *sources]
+        hw = self.plan(ref.hw, len(frames))
+        t0 = time.perf_counter()
+        arrays = [resize_frame(f, hw) for f in frames]
+        images = torch.from_numpy(np.stack([a[0] for a in arrays]))[None]
+        intrinsics = torch.from_numpy(np.stack([a[1] for a in arrays]).astype(np.float32))[None]
+        poses = torch.from_numpy(np.stack([f.world_T_cam for f in frames]))[None]
+        d_min = torch.tensor([depth_min], dtype=torch.float32)
+        d_max = torch.tensor([depth_max], dtype=torch.float32)
+
+        def run() -> tuple[np.ndarray, np.ndarray]:
+            out = predict(self.model, images, intrinsics, poses, d_min, d_max, self.dtype)
+            return out.depth[0, 0].cpu().numpy(), out.confidence[0, 0].cpu().numpy()
+
+        peak_mb = None
+        if self.measure_memory:
+            (depth, conf), peak = measure_peak(run, self.device)
+            peak_mb = peak.torch_mb
+        else:
+            depth, conf = run()
+        runtime = time.perf_counter() - t0
+        depth = depth.astype(np.float32)
+        depth[~np.isfinite(depth)] = np.nan
+        return DepthResult(depth, conf.astype(np.float32), arrays[0][1], hw, runtime, peak_mb)

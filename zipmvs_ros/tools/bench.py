@@ -1,0 +1,220 @@
+"""zipmvs-bench: latency and peak memory of the ZipMVS network (or the whole per-view pipeline).
+
+Records one JSON object per (size, views, dtype): height, width, views, dtype, device,
+latency_s (median over --repeat runs after --warmup), latency_min_s/latency_max_s, peak_mb
+(CUDA: torch.cuda.max_memory_allocated; CPU: peak of torch's allocations, measured in a separate
+profiled run), rss_mb (CPU process RSS high-water mark), predicted_mb (the memory model).
+
+    zipmvs-bench --sizes 512x640 --views 2,5,6 --repeat 5 --json out/bench.json
+    zipmvs-bench --calibrate zipmvs_ros/core/memory_calibration.json   # refit the memory model
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import platform
+import statistics
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from zipmvs_ros.core.errors import ZipMVSError
+from zipmvs_ros.core.frame import Frame
+from zipmvs_ros.core.memory import (
+    MemoryCoefficients,
+    calibration_key,
+    fit_coefficients,
+    load_shipped_coefficients,
+    measure_forward_mb,
+    relative_error,
+)
+from zipmvs_ros.core.memory_probe import measure_peak
+from zipmvs_ros.core.pipeline import DepthEstimator
+from zipmvs_ros.model.checkpoint import load_model
+from zipmvs_ros.model.config import ZipMVSConfig
+from zipmvs_ros.model.inference import predict
+from zipmvs_ros.model.zipmvs import ZipMVS
+from zipmvs_ros.tools.cli_common import fail, parse_int_list, setup_logging
+
+LOG = logging.getLogger("zipmvs.bench")
+DEFAULT_SIZES = "256x320,512x640,1152x1600,1200x1600"
+
+
+def parse_sizes(text: str) -> list[tuple[int, int]]:
+    out = []
+    for part in text.split(","):
+        try:
+            h, w = (int(v) for v in part.lower().split("x"))
+        except ValueError as exc:
+            raise argparse.ArgumentTypeError(f"sizes must look like 512x640,1152x1600 (HxW), got {part!r}") from exc
+        out.append((h, w))
+    return out
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="zipmvs-bench", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--sizes", type=parse_sizes, default=parse_sizes(DEFAULT_SIZES))
+    p.add_argument("--views", type=parse_int_list, default=[2, 3, 4, 5, 6])
+    p.add_argument("--dtype", default="fp32", help="comma list of fp32, fp16, bf16 (reduced precision on CUDA)")
+    p.add_argument("--repeat", type=int, default=5)
+    p.add_argument("--warmup", type=int, default=1)
+    p.add_argument("--source-features", choices=("cache", "recompute"), default=None, help="override the model's mode")
+    p.add_argument("--weights", type=Path, default=None, help="checkpoint (default: shipped weights)")
+    p.add_argument("--pipeline", action="store_true", help="time DepthEstimator.estimate on Frames (resize, copies) instead of the bare network")
+    p.add_argument("--no-memory", action="store_true", help="skip the peak-memory run")
+    p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: default)")
+    p.add_argument("--json", type=Path, default=None)
+    p.add_argument("--calibrate", type=Path, default=None, help="fit the memory model on this device and write/merge it into this JSON")
+    p.add_argument("-v", "--verbose", action="store_true")
+    return p
+
+
+def synthetic_inputs(hw: tuple[int, int], views: int, device: torch.device) -> tuple[torch.Tensor, ...]:
+    """Random images with a plausible rig: (images, K, poses, d_min, d_max)."""
+    h, w = hw
+    gen = torch.Generator().manual_seed(0)
+    images = torch.rand(1, views, 3, h, w, generator=gen).to(device)
+    K = torch.tensor([[0.9 * w, 0.0, w / 2], [0.0, 0.9 * w, h / 2], [0.0, 0.0, 1.0]])
+    intrinsics = K.expand(1, views, 3, 3).clone().to(device)
+    poses = torch.eye(4, dtype=torch.float64).expand(1, views, 4, 4).clone()
+    for i in range(views):
+        poses[0, i, 0, 3] = 0.05 * i
+    return images, intrinsics, poses.to(device), torch.tensor([1.0], device=device), torch.tensor([10.0], device=device)
+
+
+def synthetic_frames(hw: tuple[int, int], views: int) -> list[Frame]:
+    rng = np.random.default_rng(0)
+    h, w = hw
+    K = np.array([[0.9 * w, 0.0, w / 2], [0.0, 0.9 * w, h / 2], [0.0, 0.0, 1.0]])
+    frames = []
+    for i in range(views):
+        T = np.eye(4)
+        T[0, 3] = 0.05 * i
+        frames.append(Frame(rng.integers(0, 255, (h, w, 3), dtype=np.uint8), K, T, stamp_ns=i))
+    return frames
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def bench_one(
+    model: ZipMVS, hw: tuple[int, int], views: int, dtype: str, device: torch.device, args: argparse.Namespace,
+    coefficients: MemoryCoefficients | None,
+) -> dict[str, Any]:
+    if args.pipeline:
+        est = DepthEstimator(model, device, dtype, inference_hw=hw, coefficients=coefficients or MemoryCoefficients(0, 0, 0))
+        frames = synthetic_frames(hw, views)
+        call = lambda: est.estimate(frames[0], frames[1:], 1.0, 10.0)  # noqa: E731
+    else:
+        inputs = synthetic_inputs(hw, views, device)
+        call = lambda: predict(model, *inputs, dtype=dtype)  # noqa: E731
+    for _ in range(args.warmup):
+        call()
+    times = []
+    for _ in range(args.repeat):
+        _sync(device)
+        t0 = time.perf_counter()
+        call()
+        _sync(device)
+        times.append(time.perf_counter() - t0)
+    record: dict[str, Any] = {
+        "height": hw[0], "width": hw[1], "views": views, "dtype": dtype, "device": str(device),
+        "mode": "pipeline" if args.pipeline else "network", "source_features": model.config.source_features,
+        "latency_s": statistics.median(times), "latency_min_s": min(times), "latency_max_s": max(times),
+        "repeat": args.repeat,
+    }
+    if not args.no_memory:
+        _, peak = measure_peak(call, device)
+        record["peak_mb"] = peak.torch_mb
+        record["rss_mb"] = peak.rss_mb
+    if coefficients is not None:
+        record["predicted_mb"] = coefficients.predict_mb(hw, views)
+        if "peak_mb" in record:
+            record["prediction_error"] = relative_error(record["predicted_mb"], record["peak_mb"])
+    return record
+
+
+def hardware(device: torch.device) -> str:
+    if device.type == "cuda":
+        return torch.cuda.get_device_name(device)
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f"{cpu}, {torch.get_num_threads()} torch threads"
+
+
+def markdown_table(records: list[dict[str, Any]]) -> str:
+    lines = ["| H x W | N | dtype | device | latency s (min-max) | peak MB | predicted MB |", "|---|---|---|---|---|---|---|"]
+    for r in records:
+        peak = f"{r['peak_mb']:.1f}" if "peak_mb" in r else "-"
+        pred = f"{r['predicted_mb']:.1f}" if "predicted_mb" in r else "-"
+        lines.append(
+            f"| {r['height']}x{r['width']} | {r['views']} | {r['dtype']} | {r['device']} | "
+            f"{r['latency_s']:.3f} ({r['latency_min_s']:.3f}-{r['latency_max_s']:.3f}) | {peak} | {pred} |"
+        )
+    return "\n".join(lines)
+
+
+def run_calibration(model: ZipMVS, device: torch.device, dtypes: list[str], out: Path) -> dict[str, Any]:
+    table = json.loads(out.read_text()) if out.is_file() else {}
+    for dtype in dtypes:
+        samples = [(h, w, n, measure_forward_mb(model, (h, w), n, device, dtype)) for h, w in ((256, 320), (512, 640)) for n in (2, 5)]
+        coef = fit_coefficients(samples)
+        key = calibration_key(device, dtype, model.config.source_features)
+        table[key] = {"a": coef.a, "b": coef.b, "c": coef.c, "samples": samples, "hardware": hardware(device), "torch": torch.__version__}
+        LOG.info("%s: a=%.4g b=%.4g c=%.2f", key, coef.a, coef.b, coef.c)
+    out.write_text(json.dumps(table, indent=1) + "\n")
+    return table
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    setup_logging(args.verbose)
+    try:
+        device = torch.device(args.device)
+        if device.type == "cuda" and not torch.cuda.is_available():
+            return fail("--device cuda given but CUDA is not available")
+        if args.threads > 0:
+            torch.set_num_threads(args.threads)
+        overrides = {"source_features": args.source_features} if args.source_features else None
+        try:
+            model = load_model(args.weights, device, overrides)
+        except ZipMVSError as exc:
+            if args.weights is not None:
+                raise
+            LOG.warning("%s; benchmarking randomly initialised weights (same cost)", exc)
+            cfg = ZipMVSConfig(**({"source_features": args.source_features} if args.source_features else {}))
+            model = ZipMVS(cfg).to(device).eval()
+        dtypes = [d.strip() for d in args.dtype.split(",") if d.strip()]
+        if args.calibrate is not None:
+            run_calibration(model, device, dtypes, args.calibrate)
+            print(f"wrote memory calibration to {args.calibrate}")
+            return 0
+        records = []
+        for dtype in dtypes:
+            coef = load_shipped_coefficients(calibration_key(device, dtype, model.config.source_features))
+            for hw in args.sizes:
+                for views in args.views:
+                    rec = bench_one(model, hw, views, dtype, device, args, coef)
+                    rec["hardware"] = hardware(device)
+                    records.append(rec)
+                    LOG.info("%dx%d N=%d %s: %.3f s, peak %s MB", hw[0], hw[1], views, dtype, rec["latency_s"], f"{rec.get('peak_mb', float('nan')):.1f}")
+        print(markdown_table(records))
+        if args.json is not None:
+            args.json.parent.mkdir(parents=True, exist_ok=True)
+            args.json.write_text(json.dumps(records, indent=1) + "\n")
+    except ZipMVSError as exc:
+        return fail(str(exc))
+    return 0
