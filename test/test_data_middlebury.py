@@ -200,3 +200,63 @@ def test_upright_keeps_projections(loaded: dict) -> None:
         expect = np.stack([639 - uv_r[:, 0], 479 - uv_r[:, 1]], 1) if flip else uv_r
         np.testing.assert_allclose(uv_f, expect, atol=1e-6)
         np.testing.assert_allclose(z_f, z_r, atol=1e-9)
+
+
+class TestDemoTool:
+    """tools/middlebury_demo: source choice, the bounding-box proxy, and one tiny run."""
+
+    def test_sources_skip_duplicate_viewpoint(self, loaded: dict) -> None:
+        from zipmvs_ros.tools.middlebury_demo import choose_sources
+
+        s, _ = loaded["temple"]
+        i = s.index("templeSR0001")
+        src = choose_sources(s, i, 4)
+        assert len(set(src)) == 4 and i not in src
+        assert s.index("templeSR0011") not in src  # same viewpoint: no baseline
+        c0 = s.frames[i].world_T_cam[:3, 3]
+        for j in src:
+            assert np.linalg.norm(s.frames[j].world_T_cam[:3, 3] - c0) > 0.05
+        with pytest.raises(InputError, match="asked for 16 sources"):
+            choose_sources(s, i, 16)
+
+    def test_inside_box_analytic(self) -> None:
+        from zipmvs_ros.tools.middlebury_demo import inside_box
+
+        K = np.array([[10.0, 0.0, 1.5], [0.0, 10.0, 1.5], [0.0, 0.0, 1.0]])
+        T = np.eye(4)
+        T[:3, 3] = [0.0, 0.0, -1.0]  # camera 1 m behind the world origin, looking along +z
+        depth = np.full((4, 4), 1.0)
+        depth[0, 0] = 3.0  # world z = 2: outside
+        depth[1, 1] = np.nan
+        ok = inside_box(depth, K, T, np.array([-0.2, -0.2, -0.1]), np.array([0.2, 0.2, 0.1]))
+        expect = np.ones((4, 4), bool)
+        expect[0, 0] = expect[1, 1] = False
+        np.testing.assert_array_equal(ok, expect)
+
+    def test_tiny_run(self, shared_data: Path, tmp_path: Path) -> None:
+        import json
+
+        import torch
+
+        from zipmvs_ros.tools.middlebury_demo import main
+
+        data = shared_data / "middlebury_sparse_ring"
+        threads = torch.get_num_threads()
+        try:
+            rc = main(["--data", str(data), "--out", str(tmp_path), "--sets", "dino", "--refs", "dinoSR0004",
+                       "--size", "64x80", "--views", "3", "--threads", "1"])
+        finally:
+            torch.set_num_threads(threads)
+        assert rc == 0
+        summary = json.loads((tmp_path / "middlebury_summary.json").read_text())
+        (rec,) = summary["views"]
+        assert rec["reference"] == "dinoSR0004" and len(rec["sources"]) == 2 and rec["hw"] == [64, 80]
+        assert Path(rec["picture"]).is_file()
+        assert 0.0 <= rec["in_bbox"] <= 1.0
+        assert rec["bbox_depth"][0] < rec["bbox_depth"][1]
+        assert rec["bright_depth_p5"] <= rec["bright_depth_p50"] <= rec["bright_depth_p95"]
+
+    def test_missing_set_folder(self, tmp_path: Path) -> None:
+        from zipmvs_ros.tools.middlebury_demo import main
+
+        assert main(["--data", str(tmp_path), "--out", str(tmp_path / "o"), "--size", "64x80"]) == 1

@@ -4,6 +4,7 @@ from __future__ import annotations
 import json
 import logging
 from pathlib import Path
+from typing import Iterator
 
 import cv2
 import numpy as np
@@ -15,11 +16,22 @@ from zipmvs_ros.core.preview import colorize, depth_panel, robust_range
 from zipmvs_ros.data.mvsnet_format import write_mvsnet_scene
 from zipmvs_ros.data.synthetic import FAMILIES, HELDOUT_SEEDS, make_sample
 from zipmvs_ros.tools.evaluate import (
-    ERROR_PICTURE_MAX, EvalCase, _json_safe, aggregate, error_picture, format_table, main, score_case, summarize, synthetic_cases,
+    ERROR_PICTURE_MAX, EvalCase, aggregate, error_picture, format_table, json_safe, main, score_case, summarize,
+    synthetic_cases,
 )
 
 HW = (64, 80)
 SMALL = ["--size", f"{HW[0]}x{HW[1]}", "--views", "3", "--threads", "1"]
+
+
+@pytest.fixture(autouse=True)
+def _restore_torch_threads() -> Iterator[None]:
+    """--threads sets torch's process-wide thread count; give the next test the old one back."""
+    import torch
+
+    threads = torch.get_num_threads()
+    yield
+    torch.set_num_threads(threads)
 
 
 def _case(gt: np.ndarray, key: str = "synthetic/object/1", group: str = "object") -> EvalCase:
@@ -99,8 +111,8 @@ class TestScoreAndAggregate:
             aggregate([], 0.5)
 
 
-def test_json_safe() -> None:
-    out = _json_safe({"a": float("nan"), "b": [np.float32(1.5), np.int64(2), float("inf")], "c": "x"})
+def testjson_safe() -> None:
+    out = json_safe({"a": float("nan"), "b": [np.float32(1.5), np.int64(2), float("inf")], "c": "x"})
     assert out == {"a": None, "b": [1.5, 2, None], "c": "x"}
     json.dumps(out, allow_nan=False)
 
@@ -151,13 +163,14 @@ def test_cli_synthetic_space(tmp_path: Path, capsys: pytest.CaptureFixture[str])
 
 def test_cli_mvsnet_matches_synthetic(tmp_path: Path) -> None:
     """The same scene through an MVSNet folder gives the same numbers as the synthetic path."""
-    sample = make_sample(HELDOUT_SEEDS[1], "object", HW, 3)
+    sample = make_sample(HELDOUT_SEEDS[0], "object", HW, 3)
     root = write_mvsnet_scene(tmp_path / "scan_a", sample.frames, (sample.depth_min, sample.depth_max),
                               pairs={0: [(1, 2.0), (2, 1.0)]})
     synth_json, mvs_json = tmp_path / "s.json", tmp_path / "m.json"
-    assert main(["--synthetic-heldout", "2", "--family", "object", *SMALL, "--json", str(synth_json)]) == 0
+    assert main(["--synthetic-heldout", "1", "--family", "object", *SMALL, "--json", str(synth_json)]) == 0
     assert main(["--mvsnet", str(tmp_path), *SMALL, "--json", str(mvs_json)]) == 0
-    synth = {s["key"]: s for s in _strict_json(synth_json)["scenes"]}[f"synthetic/object/{HELDOUT_SEEDS[1]}"]
+    (synth,) = _strict_json(synth_json)["scenes"]
+    assert synth["key"] == f"synthetic/object/{HELDOUT_SEEDS[0]}"
     mvs = _strict_json(mvs_json)
     (scene,) = mvs["scenes"]
     assert scene["key"] == "mvsnet/scan_a/00000000" and root.name == "scan_a"

@@ -278,12 +278,12 @@ def format_table(summary: dict[str, dict[str, float]]) -> str:
     return "\n".join(lines)
 
 
-def _json_safe(obj: Any) -> Any:
+def json_safe(obj: Any) -> Any:
     """NaN / Inf -> None, numpy scalars -> Python, recursively (strict JSON)."""
     if isinstance(obj, dict):
-        return {str(k): _json_safe(v) for k, v in obj.items()}
+        return {str(k): json_safe(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
-        return [_json_safe(v) for v in obj]
+        return [json_safe(v) for v in obj]
     if isinstance(obj, (np.floating, float)):
         v = float(obj)
         return v if math.isfinite(v) else None
@@ -301,7 +301,8 @@ def _picture_name(key: str) -> str:
 # ------------------------------------------------------------------------------------------------
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="zipmvs-eval", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(prog="zipmvs-eval", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--weights", type=Path, default=None, help="checkpoint (default: the shipped weights)")
     p.add_argument("--synthetic-heldout", type=int, default=0, metavar="N",
                    help="evaluate the first N seeds of the synthetic held-out split")
@@ -418,7 +419,7 @@ def main(argv: list[str] | None = None) -> int:
         return fail(str(exc))
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(_json_safe(summary), indent=2, allow_nan=False) + "\n")
+        args.json.write_text(json.dumps(json_safe(summary), indent=2, allow_nan=False) + "\n")
         LOG.info("wrote %s", args.json)
     weights = summary["weights"]
     print(f"weights {weights['path']} (step {weights['step']}), size {args.size[0]}x{args.size[1]}, "
@@ -433,5 +434,5 @@ if __name__ == "__main__":
 
 __all__ = [
     "EvalCase", "CaseResult", "synthetic_cases", "mvsnet_cases", "score_case", "aggregate", "summarize",
-    "error_picture", "format_table", "build_parser", "run", "main",
+    "error_picture", "format_table", "json_safe", "build_parser", "run", "main",
 ]
