@@ -34,7 +34,7 @@
       min_sources: 1      # keyframes with fewer usable sources give no depth
       min_score: 0.001    # MVSNet view score threshold
     depth:
-      mode: "auto"        # fixed: [min, max]; auto: estimated from the last maps inside [min, max]
+      mode: "fixed"       # fixed: [min, max]; auto: estimated from the last maps inside [min, max]
       min: 0.3            # metres
       max: 20.0
       margin: 0.2

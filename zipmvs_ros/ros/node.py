@@ -398,6 +398,8 @@ class ZipMVSNode(Node):
             "jobs_submitted": stats.submitted,
             "dropped_newest_wins": stats.dropped,
             "jobs_processed": stats.processed,
+            "jobs_pending": self._worker.pending,
+            "worker_busy": stats.busy,
         }
         values.update(self._in.values)
         values.update(self._out.values)

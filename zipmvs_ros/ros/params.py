@@ -74,7 +74,7 @@ SPECS: tuple[ParamSpec, ...] = (
     ParamSpec("views.min_sources", 1, "keyframes with fewer selected sources are skipped", low=1, high=15),
     ParamSpec("views.min_score", 1e-3, "sources with a view score at or below this are not used",
               low=0.0, high=1.0),
-    ParamSpec("depth.mode", "auto", "fixed: search [depth.min, depth.max]; auto: estimate the range "
+    ParamSpec("depth.mode", "fixed", "fixed: search [depth.min, depth.max]; auto: estimate the range "
               "from the last depth maps inside that envelope", choices=("fixed", "auto")),
     ParamSpec("depth.min", 0.3, "smallest depth searched (m)", low=1e-6, high=1e9),
     ParamSpec("depth.max", 20.0, "largest depth searched (m)", low=1e-6, high=1e9),
