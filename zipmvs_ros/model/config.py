@@ -11,7 +11,7 @@ from typing import Any
 from zipmvs_ros.core.errors import ConfigError
 
 GROUP_REDUCTIONS = ("mean", "keep")
-SOURCE_FEATURE_MODES = ("cache", "recompute")
+SOURCE_FEATURE_MODES = ("cache", "offload", "recompute")
 
 
 @dataclass(frozen=True)
@@ -46,8 +46,10 @@ class ZipMVSConfig:
     # Confidence = summed probability of this many hypotheses nearest the regressed depth.
     confidence_neighbours: int = 3
     # Inference memory knobs (no effect on the result):
-    # "cache" keeps every source view's features; "recompute" re-runs the pyramid for each
-    # source view at each level so peak memory does not depend on the number of views.
+    # "cache" keeps every source view's features on the device; "offload" keeps them in host
+    # memory and streams one view at a time to the device (CUDA: device peak flat in N at cache
+    # speed; on CPU it equals "cache"); "recompute" re-runs the pyramid for each source view at
+    # each level so peak memory does not depend on the number of views on any device.
     source_features: str = "cache"
     # Upper bound on the warped-feature chunk, in MB, when warping many hypotheses at once.
     warp_chunk_mb: float = 8.0

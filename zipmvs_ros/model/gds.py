@@ -81,18 +81,20 @@ class DepthSpeculator(nn.Module):
         fractions = torch.arange(samples, 0, -1, dtype=torch.float32) / samples  # outermost first
         self.register_buffer("fractions", fractions, persistent=False)
 
-    def sample_positions(self, feature: torch.Tensor) -> torch.Tensor:
-        """Pixel offsets of every sample. Args: feature (B, C, H, W).
+    def sample_offsets(self, learned: torch.Tensor, k: int) -> torch.Tensor:
+        """Pixel offsets of direction ``k``'s samples.
+
+        Args:
+            learned: (B, 2K, H, W) learned offsets of the outermost samples (dx, dy per direction).
+            k: direction index.
 
         Returns:
-            (B, K, S, H, W, 2) offsets (dx, dy) in pixels, outermost sample first (index 0).
+            (B, S, H, W, 2) offsets (dx, dy) in pixels, outermost sample first (index 0).
         """
-        b, _, h, w = feature.shape
-        learned = self.offset_conv(feature).view(b, self.directions, 2, h, w).permute(0, 1, 3, 4, 2)
-        base = (self.unit_dirs * self.radius).to(feature.dtype).view(1, self.directions, 1, 1, 2)
-        outer = base + learned  # (B, K, H, W, 2)
-        frac = self.fractions.to(feature.dtype).view(1, 1, -1, 1, 1, 1)
-        return outer.unsqueeze(2) * frac
+        base = (self.unit_dirs[k] * self.radius).to(learned.dtype).view(1, 2, 1, 1)
+        outer = (base + learned[:, 2 * k : 2 * k + 2]).permute(0, 2, 3, 1)  # (B, H, W, 2)
+        frac = self.fractions.to(learned.dtype).view(1, -1, 1, 1, 1)
+        return outer.unsqueeze(1) * frac
 
     def forward(
         self,
@@ -112,7 +114,7 @@ class DepthSpeculator(nn.Module):
         """
         b, c, h, w = feature.shape
         norm_depth = _to_normalised_inverse(depth_up, d_min, d_max)  # (B,1,H,W)
-        offsets = self.sample_positions(feature)  # (B,K,S,H,W,2)
+        learned = self.offset_conv(feature)  # (B, 2K, H, W), deformable-style offsets
         ys, xs = torch.meshgrid(
             torch.arange(h, device=feature.device, dtype=feature.dtype),
             torch.arange(w, device=feature.device, dtype=feature.dtype),
@@ -135,8 +137,10 @@ class DepthSpeculator(nn.Module):
         outs = []
         # One direction at a time: memory holds a single hidden state, not K of them.
         for k in range(self.directions):
-            gx = (xs + offsets[:, k, ..., 0]) * (2.0 / max(w - 1, 1)) - 1.0
-            gy = (ys + offsets[:, k, ..., 1]) * (2.0 / max(h - 1, 1)) - 1.0
+            offsets = self.sample_offsets(learned, k)  # (B, S, H, W, 2)
+            gx = (xs + offsets[..., 0]) * (2.0 / max(w - 1, 1)) - 1.0
+            gy = (ys + offsets[..., 1]) * (2.0 / max(h - 1, 1)) - 1.0
+            del offsets
             grid = torch.stack([gx, gy], dim=-1).view(b, self.samples * h, w, 2)
             sampled = F.grid_sample(norm_depth, grid, mode="bilinear", padding_mode="border", align_corners=True)
             # (S, N, 1): step-major columns of sampled normalised inverse depth.

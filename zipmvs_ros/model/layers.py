@@ -36,14 +36,17 @@ class Conv3d(nn.Conv3d):
         sd = self.stride[0]
         d_out = (d + 2 - 3) // sd + 1
         weight = torch.cat([self.weight[:, :, k] for k in range(3)], dim=1)  # (Cout, 3C, kh, kw)
-        xp = F.pad(x, (0, 0, 0, 0, 1, 1))
-        slices = []
+        zeros = x.new_zeros(b, c, h, w)
+        out: torch.Tensor | None = None
         for o in range(d_out):
-            s = o * sd
-            stacked = torch.cat([xp[:, :, s], xp[:, :, s + 1], xp[:, :, s + 2]], dim=1)
-            stacked = stacked.contiguous(memory_format=torch.channels_last)
-            slices.append(F.conv2d(stacked, weight, self.bias, self.stride[1:], self.padding[1:]))
-        return torch.stack(slices, dim=2)
+            taps = [x[:, :, i] if 0 <= i < d else zeros for i in (o * sd - 1, o * sd, o * sd + 1)]
+            stacked = torch.cat(taps, dim=1).contiguous(memory_format=torch.channels_last)
+            y = F.conv2d(stacked, weight, self.bias, self.stride[1:], self.padding[1:])
+            if out is None:
+                out = x.new_empty(b, y.shape[1], d_out, y.shape[2], y.shape[3])
+            out[:, :, o] = y
+        assert out is not None
+        return out
 
 
 class ConvTranspose3d(nn.ConvTranspose3d):
@@ -58,20 +61,20 @@ class ConvTranspose3d(nn.ConvTranspose3d):
             or not _depth_taps_supported(self.kernel_size, self.padding, self.dilation, self.groups)
         ):
             return super().forward(x, output_size)
-        d = x.shape[2]
+        b, c, d, h, w = x.shape
         # out[d] = sum_k convT2d(x[d + 1 - k], W[:, :, k]); stack taps k = 0, 1, 2 on channels.
         weight = torch.cat([self.weight[:, :, k] for k in range(3)], dim=0)  # (3Cin, Cout, kh, kw)
-        xp = F.pad(x, (0, 0, 0, 0, 1, 1))
-        slices = []
+        zeros = x.new_zeros(b, c, h, w)
+        out: torch.Tensor | None = None
         for o in range(d):
-            stacked = torch.cat([xp[:, :, o + 2], xp[:, :, o + 1], xp[:, :, o]], dim=1)
-            stacked = stacked.contiguous(memory_format=torch.channels_last)
-            slices.append(
-                F.conv_transpose2d(
-                    stacked, weight, self.bias, self.stride[1:], self.padding[1:], self.output_padding[1:]
-                )
-            )
-        return torch.stack(slices, dim=2)
+            taps = [x[:, :, i] if 0 <= i < d else zeros for i in (o + 1, o, o - 1)]
+            stacked = torch.cat(taps, dim=1).contiguous(memory_format=torch.channels_last)
+            y = F.conv_transpose2d(stacked, weight, self.bias, self.stride[1:], self.padding[1:], self.output_padding[1:])
+            if out is None:
+                out = x.new_empty(b, y.shape[1], d, y.shape[2], y.shape[3])
+            out[:, :, o] = y
+        assert out is not None
+        return out
 
 
 class ConvBnReLU3d(nn.Sequential):

@@ -39,7 +39,13 @@ class DepthRefinement(nn.Module):
         up = self.depth_up(self.depth_branch(norm))[:, :, :h, :w]
         if up.shape[2:] != (h, w):
             up = F.interpolate(up, size=(h, w), mode="nearest")
-        res = self.residual(self.fuse(torch.cat([up, self.image_branch(image)], dim=1)))
+        # fuse(cat([up, img])) computed as conv(up) + conv(img) with the two weight halves:
+        # the same convolution without the 16-channel full-resolution concatenation.
+        conv, bn = self.fuse[0], self.fuse[1]
+        fused = F.conv2d(up, conv.weight[:, :8], conv.bias, padding=1)
+        del up
+        fused += F.conv2d(self.image_branch(image), conv.weight[:, 8:], None, padding=1)
+        res = self.residual(self.fuse[2](bn(fused)))
         norm_up = F.interpolate(norm, scale_factor=2, mode="nearest")[:, :, :h, :w]
         if norm_up.shape[2:] != (h, w):
             norm_up = F.interpolate(norm, size=(h, w), mode="nearest")

@@ -25,8 +25,9 @@ class _Up(nn.Module):
         self.bn = nn.BatchNorm3d(c_out)
 
     def forward(self, x: torch.Tensor, skip: torch.Tensor) -> torch.Tensor:
-        y = torch.relu(self.bn(self.deconv(x)))
-        return resize_to(y, tuple(skip.shape[2:])) + skip
+        y = resize_to(torch.relu(self.bn(self.deconv(x))), tuple(skip.shape[2:]))
+        # In place only without autograd: ReLU's backward needs its output intact.
+        return y + skip if torch.is_grad_enabled() else y.add_(skip)
 
 
 class CostRegularization(nn.Module):

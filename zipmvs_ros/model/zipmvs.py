@@ -129,9 +129,17 @@ class ZipMVS(nn.Module):
     def _source_features(self, images: torch.Tensor) -> SourceFeatures:
         """Return f(source_index, level) -> (B, C_l, h_l, w_l) per the config's cache mode."""
         n_src = images.shape[1] - 1
-        if self.config.source_features == "cache":
+        mode = self.config.source_features
+        if mode == "cache" or (mode == "offload" and images.device.type == "cpu"):
             cache = [self.fpn(images[:, i + 1]) for i in range(n_src)]
             return lambda i, level: cache[i][level]
+        if mode == "offload":
+            device = images.device
+            host = [
+                {lvl: f.to("cpu", non_blocking=True) for lvl, f in self.fpn(images[:, i + 1]).items()}
+                for i in range(n_src)
+            ]
+            return lambda i, level: host[i][level].to(device, non_blocking=True)
         return lambda i, level: self.fpn(images[:, i + 1])[level]
 
     def _aggregate(
@@ -245,6 +253,9 @@ class ZipMVS(nn.Module):
             del cost
             levels[level] = LevelOutput(depth, conf, hyp, prob, spec, coeff)
 
+        # Source and reference features are no longer needed: free them before the
+        # full-resolution refinement, where the forward's memory peaks.
+        del src_features, ref_feats, feat
         full = self.refine(images[:, 0], depth, d_min, d_max)
         full = torch.maximum(torch.minimum(full, d_max.view(-1, 1, 1, 1)), d_min.view(-1, 1, 1, 1))
         conf_full = F.interpolate(conf, size=full.shape[2:], mode="nearest")
