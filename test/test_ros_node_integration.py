@@ -51,6 +51,7 @@ PROBE_DT_NS = 200_000_000
 #: (fixed range 60..200 m around the bag's 74.5..182.8 m; space_flyaround, 128x160, 5 views).
 MAX_MEDIAN_REL_ERROR = 0.30
 
+MAP_MAX_VOXELS = 3000
 NODE_ARGS = [
     "--ros-args", "-r", f"__ns:={NS}", "--params-file", str(REPO / "config" / "zipmvs.yaml"),
     "-r", "image:=/camera/image_raw", "-r", "camera_info:=/camera/camera_info", "-r", "pose:=/camera/pose",
@@ -58,6 +59,8 @@ NODE_ARGS = [
     "-p", "depth.min:=60.0", "-p", "depth.max:=200.0", "-p", "input_qos.reliability:=reliable",
     "-p", "output_qos.depth:=10", "-p", "diagnostics.period_s:=0.2", "-p", f"log_throttle_s:={THROTTLE_S}",
     "-p", "sync.max_wait_s:=0.5", "-p", "use_sim_time:=true",
+    "-p", "map.enabled:=true", "-p", "map.voxel_size:=2.0", "-p", f"map.max_voxels:={MAP_MAX_VOXELS}",
+    "-p", "map.geo_depth:=0.05",
 ]
 
 
@@ -73,6 +76,7 @@ class Received:
     depth_info: list[CameraInfo] = field(default_factory=list)
     confidence: list[Image] = field(default_factory=list)
     points: list[PointCloud2] = field(default_factory=list)
+    map_points: list[PointCloud2] = field(default_factory=list)
     diagnostics: list[DiagnosticArray] = field(default_factory=list)
 
 
@@ -94,6 +98,7 @@ class Probe:
         sub(CameraInfo, f"{NS}/depth/camera_info", self.got.depth_info.append, reliable)
         sub(Image, f"{NS}/confidence", self.got.confidence.append, reliable)
         sub(PointCloud2, f"{NS}/points", self.got.points.append, reliable)
+        sub(PointCloud2, f"{NS}/map_points", self.got.map_points.append, reliable)
         sub(DiagnosticArray, "/diagnostics", self.got.diagnostics.append, QoSProfile(depth=50))
         self.stamp_ns = PROBE_T0_NS
         self.frame_index = 0
@@ -262,7 +267,7 @@ def node(ros_ctx: rclpy.Context, frames: list[Frame], tmp_path_factory: pytest.T
 def test_replay_gives_stamped_accurate_depth_and_points(node: RunningNode, frames: list[Frame]) -> None:
     probe, got = node.probe, node.probe.got
     by_stamp = {f.stamp_ns: f for f in frames}
-    n = {k: len(getattr(got, k)) for k in ("depth", "depth_info", "confidence", "points")}
+    n = {k: len(getattr(got, k)) for k in ("depth", "depth_info", "confidence", "points", "map_points")}
     published0 = probe.counter("depth_published")
     env = dict(os.environ)
     replay = subprocess.Popen([sys.executable, "-m", "zipmvs_ros.tools.replay", str(BAG), "--wait-subscribers", "1",
@@ -333,6 +338,22 @@ def test_replay_gives_stamped_accurate_depth_and_points(node: RunningNode, frame
     per_map = [float(np.median(e)) for e in errors]
     print(f"replay: {len(depth)} depth maps, median relative error {median:.3f}, per map {np.round(per_map, 3)}")
     assert median < MAX_MEDIAN_REL_ERROR, per_map
+    # map_points: one fused cloud per depth map, bounded, in the world frame, on the scene's surfaces.
+    maps = [m for m in got.map_points[n["map_points"]:] if stamp_to_ns(m.header.stamp) in by_stamp]
+    assert len(maps) == len(depth) and all(m.header.frame_id == "world" for m in maps)
+    assert all(m.width <= MAP_MAX_VOXELS and m.point_step == 16 for m in maps) and maps[-1].width > 0
+    xyz, _ = pointcloud2_to_xyz_rgb(maps[-1])
+    ref = by_stamp[stamp_to_ns(maps[-1].header.stamp)]
+    cam_T_world = invert_pose(ref.world_T_cam)
+    pts = xyz.astype(np.float64) @ cam_T_world[:3, :3].T + cam_T_world[:3, 3]
+    uvw = pts @ ref.K.T
+    u, v = np.rint(uvw[:, 0] / uvw[:, 2]).astype(int), np.rint(uvw[:, 1] / uvw[:, 2]).astype(int)
+    inside = (pts[:, 2] > 0) & (u >= 0) & (u < ref.hw[1]) & (v >= 0) & (v < ref.hw[0])
+    gt_z = ref.depth_gt[v[inside], u[inside]]
+    ok = np.isfinite(gt_z)
+    map_err = float(np.median(np.abs(pts[inside, 2][ok] - gt_z[ok]) / gt_z[ok]))
+    print(f"map_points: {maps[-1].width} voxels, {int(ok.sum())} seen by the last keyframe, median rel. error {map_err:.3f}")
+    assert ok.sum() > 50 and map_err < MAX_MEDIAN_REL_ERROR
 
 
 # ---------------------------------------------------------------------------------------------
