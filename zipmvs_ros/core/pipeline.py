@@ -20,6 +20,7 @@ from zipmvs_ros.core.errors import ConfigError, InputError, MemoryBudgetError
 from zipmvs_ros.core.frame import Frame
 from zipmvs_ros.core.memory import MemoryCoefficients, MemoryPlanner, calibrate, calibration_key, load_shipped_coefficients
 from zipmvs_ros.core.memory_probe import measure_peak
+from zipmvs_ros.model.bn_folding import fold_batchnorm
 from zipmvs_ros.model.checkpoint import load_model
 from zipmvs_ros.model.inference import DTYPES, predict
 from zipmvs_ros.model.zipmvs import ZipMVS
@@ -72,7 +73,7 @@ class DepthEstimator:
     """Runs ZipMVS on posed frames under a memory budget.
 
     Args:
-        model: a ZipMVS network (eval mode is set here).
+        model: a ZipMVS network (an eval-mode copy with BatchNorm folded is used).
         device: torch device to run on.
         dtype: "fp32", or "fp16"/"bf16" on CUDA.
         max_memory_mb: peak budget for one forward; None for no cap.
@@ -104,7 +105,8 @@ class DepthEstimator:
             raise ConfigError(f"dtype {dtype} needs a CUDA device")
         if inference_hw is not None and min(inference_hw) < 16:
             raise ConfigError(f"inference size must be at least 16x16, got {inference_hw}")
-        self.model = model.to(self.device).eval()
+        # Inference copy with BatchNorm folded into the convolutions (same result, less work).
+        self.model = fold_batchnorm(model).to(self.device)
         self.dtype = dtype
         self.inference_hw = tuple(inference_hw) if inference_hw is not None else None
         self.max_dim = max_dim

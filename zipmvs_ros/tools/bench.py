@@ -34,6 +34,7 @@ from zipmvs_ros.core.memory import (
 )
 from zipmvs_ros.core.memory_probe import measure_peak
 from zipmvs_ros.core.pipeline import DepthEstimator
+from zipmvs_ros.model.bn_folding import fold_batchnorm
 from zipmvs_ros.model.checkpoint import load_model
 from zipmvs_ros.model.config import ZipMVSConfig
 from zipmvs_ros.model.inference import predict
@@ -197,6 +198,7 @@ def main(argv: list[str] | None = None) -> int:
             LOG.warning("%s; benchmarking randomly initialised weights (same cost)", exc)
             cfg = ZipMVSConfig(**({"source_features": args.source_features} if args.source_features else {}))
             model = ZipMVS(cfg).to(device).eval()
+        model = fold_batchnorm(model)  # what DepthEstimator runs
         dtypes = [d.strip() for d in args.dtype.split(",") if d.strip()]
         if args.calibrate is not None:
             run_calibration(model, device, dtypes, args.calibrate)
