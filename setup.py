@@ -40,6 +40,8 @@ setup(
             "zipmvs-demo = zipmvs_ros.tools.demo:main",
             "zipmvs-bench = zipmvs_ros.tools.bench:main",
             "zipmvs-train = zipmvs_ros.tools.train:main",
+            "zipmvs-gpu-suite = zipmvs_ros.tools.gpu_suite:main",
+            "zipmvs-middlebury-demo = zipmvs_ros.tools.middlebury_demo:main",
             "zipmvs-eval = zipmvs_ros.tools.evaluate:main",
             "zipmvs-make-bag = zipmvs_ros.tools.make_bag:main",
             "zipmvs-replay = zipmvs_ros.tools.replay:main",

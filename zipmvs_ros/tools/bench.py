@@ -71,6 +71,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: default)")
     p.add_argument("--json", type=Path, default=None)
     p.add_argument("--calibrate", type=Path, default=None, help="fit the memory model on this device and write/merge it into this JSON")
+    p.add_argument("--calib-sizes", type=parse_sizes, default=parse_sizes("256x320,512x640"), help="sizes measured by --calibrate")
     p.add_argument("-v", "--verbose", action="store_true")
     return p
 
@@ -168,10 +169,12 @@ def markdown_table(records: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
-def run_calibration(model: ZipMVS, device: torch.device, dtypes: list[str], out: Path) -> dict[str, Any]:
+def run_calibration(
+    model: ZipMVS, device: torch.device, dtypes: list[str], out: Path, sizes: list[tuple[int, int]]
+) -> dict[str, Any]:
     table = json.loads(out.read_text()) if out.is_file() else {}
     for dtype in dtypes:
-        samples = [(h, w, n, measure_forward_mb(model, (h, w), n, device, dtype)) for h, w in ((256, 320), (512, 640)) for n in (2, 5)]
+        samples = [(h, w, n, measure_forward_mb(model, (h, w), n, device, dtype)) for h, w in sizes for n in (2, 5)]
         coef = fit_coefficients(samples)
         key = calibration_key(device, dtype, model.config.source_features)
         table[key] = {"a": coef.a, "b": coef.b, "c": coef.c, "samples": samples, "hardware": hardware(device), "torch": torch.__version__}
@@ -201,7 +204,7 @@ def main(argv: list[str] | None = None) -> int:
         model = fold_batchnorm(model)  # what DepthEstimator runs
         dtypes = [d.strip() for d in args.dtype.split(",") if d.strip()]
         if args.calibrate is not None:
-            run_calibration(model, device, dtypes, args.calibrate)
+            run_calibration(model, device, dtypes, args.calibrate, args.calib_sizes)
             print(f"wrote memory calibration to {args.calibrate}")
             return 0
         records = []
