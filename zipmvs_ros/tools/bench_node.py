@@ -1,0 +1,265 @@
+"""``zipmvs-bench-node``: replay a bag into zipmvs_node and measure latency, drops and memory.
+
+Starts ``zipmvs_node`` and ``zipmvs-replay --loop`` as child processes and listens to the camera
+image and the depth output in this process. Latency is the time from an image's arrival here to
+the arrival of the depth map with the same stamp (both on this process's clock, so it includes
+DDS transport both ways). The node's resident memory is read from /proc every few seconds; drops
+come from the node's /diagnostics. Example (the space bag is recorded at 5 Hz)::
+
+    zipmvs-bench-node --bag bags/space_flyaround --duration 150 --inference-hw 256x320
+
+Children run with ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST and, unless ROS_DOMAIN_ID is set, a
+domain derived from this process id, so a benchmark never talks to the network.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from zipmvs_ros.tools.cli_common import parse_size, setup_logging
+
+LOG = logging.getLogger("zipmvs.bench_node")
+NS = "/zipmvs"
+RSS_PERIOD_S = 5.0
+
+
+@dataclass
+class BenchReport:
+    """What one benchmark run measured (times in seconds, memory in MB)."""
+
+    bag: str
+    duration_s: float
+    rate: float
+    inference_hw: str
+    images_received: int = 0
+    depth_received: int = 0
+    latency_median_s: float = float("nan")
+    latency_p90_s: float = float("nan")
+    latency_max_s: float = float("nan")
+    node_diagnostics: dict[str, str] = field(default_factory=dict)
+    rss_samples: list[tuple[float, float]] = field(default_factory=list)  # (t since start, MB)
+    rss_first_quarter_mb: float = float("nan")
+    rss_last_quarter_mb: float = float("nan")
+    node_exit_status: int | None = None
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="zipmvs-bench-node", description=__doc__.split("\n\n")[0])
+    repo = Path(__file__).resolve().parents[2]
+    p.add_argument("--bag", type=Path, default=repo / "bags" / "space_flyaround", help="rosbag2 bag to loop")
+    p.add_argument("--rate", type=float, default=1.0, help="replay speed factor (1.0: the recorded 5 Hz)")
+    p.add_argument("--duration", type=float, default=120.0, help="seconds of replay to measure")
+    p.add_argument("--inference-hw", type=parse_size, default=None, metavar="HxW",
+                   help="fixed inference size (default: the planner's choice)")
+    p.add_argument("--params-file", type=Path, default=repo / "config" / "zipmvs.yaml")
+    p.add_argument("-p", "--param", action="append", default=[], metavar="NAME:=VALUE",
+                   help="extra node parameter override (repeatable)")
+    p.add_argument("--depth-margin", type=float, default=0.2,
+                   help="depth range = the bag's recorded range widened by this (default 0.2)")
+    p.add_argument("--json", type=Path, default=None, help="also write the report as JSON here")
+    p.add_argument("--start-timeout", type=float, default=120.0, help="seconds to wait for the node")
+    p.add_argument("-v", "--verbose", action="store_true")
+    return p
+
+
+def _rss_mb(pid: int) -> float:
+    try:
+        with open(f"/proc/{pid}/status", encoding="ascii") as f:
+            for line in f:
+                if line.startswith("VmRSS:"):
+                    return float(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return float("nan")
+
+
+def _child_env() -> dict[str, str]:
+    env = dict(os.environ)
+    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    env.setdefault("ROS_DOMAIN_ID", str(1 + os.getpid() % 100))
+    fastdds = Path(__file__).resolve().parents[2] / "config" / "fastdds.xml"
+    if fastdds.exists():
+        env.setdefault("FASTRTPS_DEFAULT_PROFILES_FILE", str(fastdds))
+    return env
+
+
+def depth_range_overrides(bag: Path, margin: float) -> list[str]:
+    """``-p depth.min/max`` from the bag's recorded depth range widened by ``margin`` ([] if absent)."""
+    from zipmvs_ros.core.errors import BagError
+    from zipmvs_ros.data.bags import read_sequence_info
+
+    try:
+        info = read_sequence_info(bag)
+    except BagError:
+        return []
+    if "depth_min" not in info or "depth_max" not in info:
+        return []
+    lo, hi = float(info["depth_min"]) * (1.0 - margin), float(info["depth_max"]) * (1.0 + margin)
+    return ["-p", f"depth.min:={lo:.6g}", "-p", f"depth.max:={hi:.6g}"]
+
+
+def _stop(proc: subprocess.Popen, timeout_s: float = 30.0) -> int | None:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=10)
+    return proc.returncode
+
+
+def run(args: argparse.Namespace) -> BenchReport:
+    """Run the benchmark and return its report (children are always stopped)."""
+    env = _child_env()
+    os.environ.update({k: env[k] for k in ("ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_DOMAIN_ID")})
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import Image
+
+    from zipmvs_ros.ros.conversions import stamp_to_ns
+
+    hw = f"{args.inference_hw[0]}x{args.inference_hw[1]}" if args.inference_hw else "planner"
+    report = BenchReport(str(args.bag), args.duration, args.rate, hw)
+    node_cmd = [sys.executable, "-m", "zipmvs_ros.ros.node", "--ros-args", "-r", f"__ns:={NS}",
+                "--params-file", str(args.params_file), "-r", "image:=/camera/image_raw",
+                "-r", "camera_info:=/camera/camera_info", "-r", "pose:=/camera/pose",
+                "-p", "input_qos.reliability:=reliable", "-p", "output_qos.depth:=10"]
+    if args.inference_hw:
+        node_cmd += ["-p", f"model.inference_hw:=[{args.inference_hw[0]},{args.inference_hw[1]}]"]
+    node_cmd += depth_range_overrides(args.bag, args.depth_margin)
+    for override in args.param:
+        node_cmd += ["-p", override]
+    LOG.info("ROS domain %s (localhost only); node: %s", env["ROS_DOMAIN_ID"], " ".join(node_cmd[3:]))
+
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    listener = rclpy.create_node("zipmvs_bench_listener", context=ctx)
+    executor = SingleThreadedExecutor(context=ctx)
+    executor.add_node(listener)
+    image_arrival: dict[int, float] = {}
+    latencies: list[float] = []
+    diag: dict[str, str] = {}
+
+    def on_image(msg: Image) -> None:
+        report.images_received += 1
+        image_arrival[stamp_to_ns(msg.header.stamp)] = time.monotonic()
+        if len(image_arrival) > 1000:  # bounded: a looping bag repeats stamps anyway
+            image_arrival.pop(next(iter(image_arrival)))
+
+    def on_depth(msg: Image) -> None:
+        report.depth_received += 1
+        t_img = image_arrival.get(stamp_to_ns(msg.header.stamp))
+        if t_img is not None:
+            latencies.append(time.monotonic() - t_img)
+
+    def on_diag(msg: DiagnosticArray) -> None:
+        for st in msg.status:
+            if st.name.startswith("zipmvs_node"):
+                diag.clear()
+                diag.update({kv.key: kv.value for kv in st.values})
+
+    reliable = QoSProfile(depth=20, reliability=ReliabilityPolicy.RELIABLE)
+    listener.create_subscription(Image, "/camera/image_raw", on_image, reliable)
+    listener.create_subscription(Image, f"{NS}/depth", on_depth, reliable)
+    listener.create_subscription(DiagnosticArray, "/diagnostics", on_diag, QoSProfile(depth=20))
+
+    node = subprocess.Popen(node_cmd, env=env)
+    replay = None
+    try:
+        deadline = time.monotonic() + args.start_timeout
+        while not diag and node.poll() is None and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.1)
+        if not diag:
+            raise RuntimeError(f"zipmvs_node did not come up within {args.start_timeout:g} s "
+                               f"(exit status {node.poll()})")
+        replay = subprocess.Popen([sys.executable, "-m", "zipmvs_ros.tools.replay", str(args.bag), "--loop",
+                                   "--rate", str(args.rate), "--wait-subscribers", "2", "--wait-timeout", "60"],
+                                  env=env, stdout=subprocess.DEVNULL)
+        while report.images_received == 0 and replay.poll() is None and time.monotonic() < deadline + 60:
+            executor.spin_once(timeout_sec=0.1)
+        t0 = time.monotonic()
+        next_rss = t0
+        while time.monotonic() - t0 < args.duration and node.poll() is None and replay.poll() is None:
+            executor.spin_once(timeout_sec=0.05)
+            now = time.monotonic()
+            if now >= next_rss:
+                report.rss_samples.append((round(now - t0, 1), round(_rss_mb(node.pid), 1)))
+                next_rss += RSS_PERIOD_S
+        report.duration_s = round(time.monotonic() - t0, 1)
+        end = time.monotonic() + 3.0
+        while time.monotonic() < end:  # last diagnostics report
+            executor.spin_once(timeout_sec=0.1)
+    finally:
+        if replay is not None:
+            _stop(replay)
+        report.node_exit_status = _stop(node)
+        executor.shutdown()
+        listener.destroy_node()
+        rclpy.try_shutdown(context=ctx)
+    if latencies:
+        lat = np.asarray(latencies)
+        report.latency_median_s = round(float(np.median(lat)), 3)
+        report.latency_p90_s = round(float(np.percentile(lat, 90)), 3)
+        report.latency_max_s = round(float(lat.max()), 3)
+    rss = [m for _, m in report.rss_samples if np.isfinite(m)]
+    if len(rss) >= 4:
+        q = len(rss) // 4
+        report.rss_first_quarter_mb = round(float(np.median(rss[:q])), 1)
+        report.rss_last_quarter_mb = round(float(np.median(rss[-q:])), 1)
+    report.node_diagnostics = dict(diag)
+    return report
+
+
+def format_report(r: BenchReport) -> str:
+    d = r.node_diagnostics
+    keys = ("device", "inference_hw", "images", "keyframes", "jobs_submitted", "dropped_newest_wins",
+            "jobs_processed", "dropped_no_pose", "dropped_duplicate", "time_resets", "inference_median_s",
+            "latency_median_s", "latency_p90_s", "max_rss_mb")
+    lines = [
+        f"bag {r.bag} at rate {r.rate:g} for {r.duration_s:g} s, inference {r.inference_hw}",
+        f"images received {r.images_received}, depth maps received {r.depth_received}",
+        f"latency image arrival -> depth arrival: median {r.latency_median_s} s, p90 {r.latency_p90_s} s, "
+        f"max {r.latency_max_s} s",
+        f"node RSS: first quarter {r.rss_first_quarter_mb} MB, last quarter {r.rss_last_quarter_mb} MB, "
+        f"samples {r.rss_samples[:1]} ... {r.rss_samples[-1:]}",
+        "node diagnostics: " + ", ".join(f"{k}={d[k]}" for k in keys if k in d),
+        f"node exit status after SIGTERM: {r.node_exit_status}",
+    ]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    setup_logging(args.verbose)
+    if not args.duration > 0 or not args.rate > 0:
+        print("zipmvs-bench-node: error: --duration and --rate must be > 0", file=sys.stderr)
+        return 2
+    try:
+        report = run(args)
+    except (RuntimeError, OSError) as err:
+        print(f"zipmvs-bench-node: error: {err}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("zipmvs-bench-node: interrupted", file=sys.stderr)
+        return 1
+    print(format_report(report))
+    if args.json:
+        args.json.write_text(json.dumps(asdict(report), indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
