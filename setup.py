@@ -41,6 +41,7 @@ setup(
             "zipmvs-bench = zipmvs_ros.tools.bench:main",
             "zipmvs-train = zipmvs_ros.tools.train:main",
             "zipmvs-gpu-suite = zipmvs_ros.tools.gpu_suite:main",
+            "zipmvs-plot-training = zipmvs_ros.tools.plot_training:main",
             "zipmvs-middlebury-demo = zipmvs_ros.tools.middlebury_demo:main",
             "zipmvs-eval = zipmvs_ros.tools.evaluate:main",
             "zipmvs-make-bag = zipmvs_ros.tools.make_bag:main",
