@@ -8,12 +8,12 @@ dark grey so black is never mistaken for a colour of the scale.
 from __future__ import annotations
 
 import os
-import tempfile
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from zipmvs_ros.core.atomic_io import atomic_write_bytes
 from zipmvs_ros.core.errors import ConfigError, InputError
 
 _FONT = cv2.FONT_HERSHEY_SIMPLEX
@@ -237,15 +237,5 @@ def save_png(path: str | os.PathLike[str], rgb: np.ndarray) -> Path:
     ok, encoded = cv2.imencode(".png", bgr)
     if not ok:
         raise InputError(f"OpenCV could not encode a {arr.shape} picture as PNG")
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(encoded.tobytes())
-        os.replace(tmp_name, target)
-    except BaseException:
-        try:
-            os.unlink(tmp_name)
-        except FileNotFoundError:
-            pass
-        raise
+    atomic_write_bytes(target, encoded.tobytes(), fsync=False)
     return target

@@ -13,13 +13,13 @@ from __future__ import annotations
 
 import logging
 import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import BinaryIO
 
 import numpy as np
 
+from zipmvs_ros.core.atomic_io import atomic_write_bytes
 from zipmvs_ros.core.errors import InputError
 
 LOGGER = logging.getLogger(__name__)
@@ -101,19 +101,7 @@ def write_ply(path: str | os.PathLike[str], xyz: np.ndarray, rgb: np.ndarray | N
     header.append("end_header")
     payload = ("\n".join(header) + "\n").encode("ascii") + table.tobytes()
 
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(payload)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp_name, target)
-    except BaseException:
-        try:
-            os.unlink(tmp_name)
-        except FileNotFoundError:
-            pass
-        raise
+    atomic_write_bytes(target, payload)
     LOGGER.debug("wrote %d points to %s", pts.shape[0], target)
     return target
 
