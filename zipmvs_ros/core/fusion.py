@@ -31,6 +31,7 @@ import numpy as np
 
 from zipmvs_ros.core.camera import invert_pose, validate_intrinsics, validate_pose
 from zipmvs_ros.core.errors import ConfigError, InputError
+from zipmvs_ros.core.voxel_map import check_cloud
 
 LOGGER = logging.getLogger(__name__)
 
@@ -400,12 +401,7 @@ def voxel_downsample(xyz: np.ndarray, rgb: np.ndarray, voxel: float) -> tuple[np
     """
     if not (np.isfinite(voxel) and voxel > 0.0):
         raise ConfigError(f"voxel size must be positive, got {voxel}")
-    pts = np.asarray(xyz, dtype=np.float64)
-    cols = np.asarray(rgb)
-    if pts.ndim != 2 or pts.shape[1] != 3:
-        raise InputError(f"xyz must be (N, 3), got {pts.shape}")
-    if cols.shape != pts.shape or cols.dtype != np.uint8:
-        raise InputError(f"rgb must be (N, 3) uint8 like xyz {pts.shape}, got {cols.shape} {cols.dtype}")
+    pts, cols = check_cloud(xyz, rgb)
     if not np.all(np.isfinite(pts)):
         raise InputError("xyz contains NaN or Inf; drop invalid points before downsampling")
     if pts.shape[0] == 0:

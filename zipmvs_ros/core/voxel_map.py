@@ -53,6 +53,17 @@ def unpack_voxel_keys(keys: np.ndarray) -> np.ndarray:
     return np.stack([(k >> (2 * _BITS)) & _MASK, (k >> _BITS) & _MASK, k & _MASK], axis=1) - _OFFSET
 
 
+def check_cloud(xyz: np.ndarray, rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Validate a coloured cloud: xyz (N, 3) -> float64, rgb (N, 3) uint8. Raises InputError."""
+    pts = np.asarray(xyz, dtype=np.float64)
+    cols = np.asarray(rgb)
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise InputError(f"xyz must be (N, 3), got {pts.shape}")
+    if cols.shape != pts.shape or cols.dtype != np.uint8:
+        raise InputError(f"rgb must be (N, 3) uint8 like xyz {pts.shape}, got {cols.shape} {cols.dtype}")
+    return pts, cols
+
+
 class VoxelMap:
     """Running-mean voxel map with a bound on the number of voxels (see module docstring).
 
@@ -97,12 +108,7 @@ class VoxelMap:
         Returns:
             The number of voxels evicted to stay within ``max_voxels``.
         """
-        pts = np.asarray(xyz, dtype=np.float64)
-        cols = np.asarray(rgb)
-        if pts.ndim != 2 or pts.shape[1] != 3:
-            raise InputError(f"xyz must be (N, 3), got {pts.shape}")
-        if cols.shape != pts.shape or cols.dtype != np.uint8:
-            raise InputError(f"rgb must be (N, 3) uint8 like xyz {pts.shape}, got {cols.shape} {cols.dtype}")
+        pts, cols = check_cloud(xyz, rgb)
         wts = np.asarray(weight, dtype=np.float64)
         if wts.ndim == 0:
             wts = np.full(pts.shape[0], float(wts))
