@@ -1,0 +1,256 @@
+"""``zipmvs-reconstruct INPUT --out DIR``: depth maps, fused point cloud and previews from recorded data.
+
+INPUT is a rosbag2 bag (directory with metadata.yaml, or a bare .mcap) with image, camera_info and
+pose topics, or an MVSNet / DTU folder (images/, cams/, pair.txt); its kind is detected from its
+contents. DIR receives::
+
+    depth/<id>.npy        float32 z-depth at the input resolution, NaN where the network has none
+    confidence/<id>.npy   float32 confidence in [0, 1]
+    mask/<id>.png         pixels that survived the fusion filters (255)
+    preview/<id>.png      image | depth | confidence, with colour bars
+    fused.ply             binary PLY: x y z (nx ny nz) red green blue
+    result.mcap           (bag input) input images + depth, confidence, points; opens in Foxglove
+    summary.json          per view and global figures and the settings, written last
+
+Example::
+
+    zipmvs-reconstruct bags/space_flyaround --out out/space --height 256 --width 320 --num-views 5
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import time
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from zipmvs_ros.core.errors import InputError, ZipMVSError
+from zipmvs_ros.tools.cli_common import setup_logging
+
+LOG = logging.getLogger("zipmvs.reconstruct")
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    return value
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
+    if not (np.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Command-line interface of zipmvs-reconstruct."""
+    p = argparse.ArgumentParser(prog="zipmvs-reconstruct", description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("input", type=Path, help="rosbag2 bag directory, .mcap file or MVSNet folder")
+    p.add_argument("--out", type=Path, required=True, help="output directory")
+    p.add_argument("--overwrite", action="store_true", help="replace an earlier result in --out")
+
+    g = p.add_argument_group("network")
+    g.add_argument("--weights", type=Path, default=None, help="checkpoint (default: the shipped weights)")
+    g.add_argument("--device", default="cpu", help="torch device, e.g. cpu, cuda, cuda:1")
+    g.add_argument("--num-views", type=int, default=5, help="images per depth map, reference included")
+    g.add_argument("--max-dim", type=_positive_int, default=None,
+                   help="cap of the inference size's long side (the memory planner picks the size)")
+    g.add_argument("--height", type=_positive_int, default=None, help="fixed inference height (with --width)")
+    g.add_argument("--width", type=_positive_int, default=None, help="fixed inference width (with --height)")
+    g.add_argument("--max-memory-mb", type=_positive_float, default=None, help="peak memory budget per depth map")
+    g.add_argument("--memory", choices=("auto", "all", "first", "off"), default="auto",
+                   help="peak-memory measurement: every view (all), first view per configuration, or off; "
+                        "auto = all on CUDA, first on CPU")
+
+    g = p.add_argument_group("views")
+    g.add_argument("--views", type=str, default=None,
+                   help="reference view ids, comma-separated (e.g. 00000000,00000004 or 0,4); default all")
+    g.add_argument("--stride", type=_positive_int, default=1, help="use every n-th input image")
+    g.add_argument("--max-frames", type=_positive_int, default=None, help="use at most this many input images")
+
+    g = p.add_argument_group("fusion")
+    g.add_argument("--conf-threshold", type=float, default=0.5, help="keep pixels with confidence above this")
+    g.add_argument("--geo-pixel", type=float, default=1.0, help="largest reprojection error (pixels)")
+    g.add_argument("--geo-depth", type=float, default=0.01, help="largest relative depth difference")
+    g.add_argument("--min-consistent", type=int, default=3, help="least number of consistent source views")
+    g.add_argument("--fusion-sources", type=_positive_int, default=10,
+                   help="reference views each view is checked against")
+    g.add_argument("--voxel", type=_positive_float, default=None, help="voxel downsampling edge (scene units)")
+    g.add_argument("--min-intensity", type=int, default=0,
+                   help="do not fuse pixels with no channel above this (0-255) within 1 px, e.g. 10 for black "
+                        "sky; 0 = off")
+    g.add_argument("--no-normals", action="store_true", help="do not write normals to fused.ply")
+
+    g = p.add_argument_group("bag input")
+    g.add_argument("--image-topic", default="/camera/image_raw", help="sensor_msgs/Image or CompressedImage")
+    g.add_argument("--camera-info-topic", default="/camera/camera_info", help="sensor_msgs/CameraInfo")
+    g.add_argument("--pose-topic", default="/camera/pose",
+                   help="pose of the camera optical frame: PoseStamped, PoseWithCovarianceStamped, Odometry "
+                        "or TransformStamped")
+    g.add_argument("--depth-gt-topic", default="/camera/depth_gt", help="optional ground-truth depth (32FC1)")
+    g.add_argument("--depth-min", type=_positive_float, default=None,
+                   help="nearest scene depth (needed when the bag has no /zipmvs/info)")
+    g.add_argument("--depth-max", type=_positive_float, default=None, help="farthest scene depth")
+    g.add_argument("--pose-tolerance", type=_positive_float, default=0.2,
+                   help="largest gap between pose samples that is interpolated (seconds)")
+    g.add_argument("--no-result-bag", action="store_true", help="do not write result.mcap for bag input")
+
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    return p
+
+
+def parse_view_ids(text: str | None, names: Sequence[str]) -> tuple[str, ...] | None:
+    """'00000003,7' -> ('00000003', '00000007'); plain numbers match zero-padded ids."""
+    if text is None:
+        return None
+    known = set(names)
+    out = []
+    for token in (t.strip() for t in text.split(",")):
+        if not token:
+            continue
+        if token not in known and token.isdigit():
+            padded = f"{int(token):08d}"
+            token = padded if padded in known else token
+        out.append(token)
+    if not out:
+        raise InputError("--views is empty; give view ids like 00000000,00000004")
+    return tuple(out)
+
+
+def _inference_hw(args: argparse.Namespace) -> tuple[int, int] | None:
+    if (args.height is None) != (args.width is None):
+        raise InputError("give --height and --width together (or --max-dim alone)")
+    if args.height is None:
+        return None
+    if args.max_dim is not None:
+        raise InputError("--max-dim and --height/--width exclude each other")
+    if min(args.height, args.width) < 16:
+        raise InputError(f"inference size must be at least 16x16, got {args.height}x{args.width}")
+    return int(args.height), int(args.width)
+
+
+def _weights_info(path: Path | None) -> dict[str, Any]:
+    from zipmvs_ros.model.checkpoint import default_weights_path, read_checkpoint
+
+    resolved = default_weights_path() if path is None else path
+    meta = read_checkpoint(resolved).get("metadata", {})
+    return {"path": str(resolved), "shipped": path is None,
+            "metadata": {k: v for k, v in meta.items() if isinstance(v, (str, int, float, bool))}}
+
+
+def _progress(total: int, disabled: bool) -> Any:
+    from tqdm import tqdm
+
+    return tqdm(total=total, unit="view", desc="depth maps", disable=disabled or not sys.stderr.isatty(),
+                file=sys.stderr, dynamic_ncols=True)
+
+
+def run(args: argparse.Namespace) -> dict[str, Any]:
+    """Do the reconstruction described by parsed ``args``; return the summary written."""
+    from zipmvs_ros.core.fusion import FusionConfig
+    from zipmvs_ros.core.offline import (OfflineConfig, ResultDir, estimate_views, fuse_views, rank_sources,
+                                         select_references, summary_dict, write_cloud, write_summary,
+                                         write_view_files)
+    from zipmvs_ros.core.pipeline import DepthEstimator
+    from zipmvs_ros.data.inputs import BagTopics, InputKind, load_input
+    from zipmvs_ros.data.result_bag import ResultView, write_result_mcap
+
+    t_start = time.perf_counter()
+    inference_hw = _inference_hw(args)
+    fusion = FusionConfig(conf_threshold=args.conf_threshold, geo_pixel=args.geo_pixel, geo_depth=args.geo_depth,
+                          min_consistent=args.min_consistent)
+    out = ResultDir(args.out, overwrite=args.overwrite)  # refuses an earlier result before any work
+    topics = BagTopics(image=args.image_topic, camera_info=args.camera_info_topic, pose=args.pose_topic,
+                       depth_gt=args.depth_gt_topic)
+    scene = load_input(args.input, topics, args.depth_min, args.depth_max, stride=args.stride,
+                       max_frames=args.max_frames, pose_tolerance_ns=int(round(args.pose_tolerance * 1e9)))
+    config = OfflineConfig(num_views=args.num_views, references=parse_view_ids(args.views, scene.names),
+                           fusion=fusion, fusion_sources=args.fusion_sources, voxel=args.voxel,
+                           memory=args.memory, normals=not args.no_normals, min_intensity=args.min_intensity)
+    ranked = rank_sources(scene.frames, scene.depth_ranges, scene.pairs)
+    refs = select_references(scene.frames, config.references)
+    LOG.info("%s input %s: %d frames %dx%d, %d reference views, depth %.4g..%.4g (%s)", scene.kind.value,
+             args.input, len(scene.frames), *scene.frames[0].hw, len(refs), *scene.depth_ranges[0],
+             scene.depth_range_origin)
+    weights = _weights_info(args.weights)
+    try:
+        estimator = DepthEstimator.from_weights(args.weights, device=args.device, max_memory_mb=args.max_memory_mb,
+                                                inference_hw=inference_hw, max_dim=args.max_dim)
+    except RuntimeError as err:  # torch: unknown device string, CUDA init failures
+        raise InputError(f"cannot use device {args.device!r}: {err}") from err
+
+    with out:
+        bar = _progress(len(refs), args.no_progress)
+        try:
+            views = estimate_views(estimator, scene.frames, scene.depth_ranges, refs, ranked, config,
+                                   on_view=lambda v: bar.update(1))
+        finally:
+            bar.close()
+        rec = fuse_views(scene.frames, views, ranked, config)
+        write_view_files(out, scene.frames, rec)
+        write_cloud(out, rec)
+        outputs = ["depth/", "confidence/", "mask/", "preview/", "fused.ply"]
+        if scene.kind in (InputKind.BAG, InputKind.MCAP) and not args.no_result_bag:
+            offsets = np.concatenate([[0], np.cumsum(rec.fusion.kept_counts)])
+            result_views = [ResultView(v.index, v.depth, v.confidence, v.K,
+                                       rec.fusion.xyz[offsets[k]:offsets[k + 1]],
+                                       rec.fusion.rgb[offsets[k]:offsets[k + 1]]) for k, v in enumerate(rec.views)]
+            write_result_mcap(out.path("result.mcap"), scene.frames, result_views, rec.xyz, rec.rgb,
+                              world_frame=scene.world_frame)
+            outputs.append("result.mcap")
+        extra = {
+            "input": {"path": str(args.input), "kind": scene.kind.value, "frames": len(scene.frames),
+                      "image_hw": list(scene.frames[0].hw), "depth_range_origin": scene.depth_range_origin,
+                      "world_frame": scene.world_frame},
+            "weights": weights,
+            "device": str(estimator.device),
+            "wall_time_s": round(time.perf_counter() - t_start, 2),
+            "outputs": outputs + ["summary.json"],
+        }
+        summary = summary_dict(scene.frames, scene.depth_ranges, rec, config, extra)
+        write_summary(out, summary)
+        out.commit()
+    return summary
+
+
+def summary_line(summary: dict[str, Any]) -> str:
+    """One line: views, points, mean runtime per depth map, inference size."""
+    hw = summary["views"][0]["inference_hw"] if summary["views"] else ["?", "?"]
+    peak = summary.get("max_peak_mb")
+    peak_text = f", peak {peak:.0f} MB" if peak is not None else ""
+    return (f"{summary['num_views']} views, {summary['total_points']} points, "
+            f"{summary['mean_runtime_s']:.2f} s per depth map at {hw[0]}x{hw[1]}{peak_text}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of zipmvs-reconstruct. Returns the exit status (0 ok, 1 error, 2 usage, 130 interrupt)."""
+    args = build_parser().parse_args(argv)
+    setup_logging(args.verbose)
+    try:
+        summary = run(args)
+    except KeyboardInterrupt:
+        LOG.error("interrupted; nothing was written to %s", args.out)
+        return 130
+    except (ZipMVSError, OSError) as err:
+        LOG.error("%s", err)
+        LOG.error("no result was written to %s", args.out)
+        return 1
+    print(f"wrote {args.out}: {summary_line(summary)}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
