@@ -1,6 +1,8 @@
 """Small building blocks shared by the network modules."""
 from __future__ import annotations
 
+from typing import Callable
+
 import torch
 from torch import nn
 from torch.nn import functional as F
@@ -21,6 +23,35 @@ def _depth_taps_supported(kernel: tuple[int, ...], padding: tuple[int, ...], dil
     return kernel[0] == 3 and padding[0] == 1 and dilation == (1, 1, 1) and groups == 1
 
 
+def _per_depth_slice(
+    x: torch.Tensor, d_out: int, taps: Callable[[int], tuple[int, int, int]], conv2d: Callable[[torch.Tensor], torch.Tensor]
+) -> torch.Tensor:
+    """Run a 3-tap-in-depth 3D (transposed) convolution as one 2D op per output depth slice.
+
+    Args:
+        x: (B, C, D, H, W).
+        d_out: output depth.
+        taps: output slice index -> the three input slice indices stacked on the channel axis
+            (indices outside [0, D) read zeros).
+        conv2d: the 2D op on the stacked (B, 3C, H, W) slices.
+
+    Returns:
+        (B, C_out, d_out, H', W').
+    """
+    b, c, d, h, w = x.shape
+    zeros = x.new_zeros(b, c, h, w)
+    out: torch.Tensor | None = None
+    for o in range(d_out):
+        stacked = torch.cat([x[:, :, i] if 0 <= i < d else zeros for i in taps(o)], dim=1)
+        y = conv2d(stacked.contiguous(memory_format=torch.channels_last))
+        if out is None:
+            out = x.new_empty(b, y.shape[1], d_out, y.shape[2], y.shape[3])
+        out[:, :, o] = y
+    if out is None:
+        raise ValueError("empty depth axis")
+    return out
+
+
 class Conv3d(nn.Conv3d):
     """nn.Conv3d whose CPU forward runs as 2D convolutions (same weights, same result).
 
@@ -32,21 +63,15 @@ class Conv3d(nn.Conv3d):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if x.device.type != "cpu" or not _depth_taps_supported(self.kernel_size, self.padding, self.dilation, self.groups):
             return super().forward(x)
-        b, c, d, h, w = x.shape
         sd = self.stride[0]
-        d_out = (d + 2 - 3) // sd + 1
+        d_out = (x.shape[2] + 2 - 3) // sd + 1
         weight = torch.cat([self.weight[:, :, k] for k in range(3)], dim=1)  # (Cout, 3C, kh, kw)
-        zeros = x.new_zeros(b, c, h, w)
-        out: torch.Tensor | None = None
-        for o in range(d_out):
-            taps = [x[:, :, i] if 0 <= i < d else zeros for i in (o * sd - 1, o * sd, o * sd + 1)]
-            stacked = torch.cat(taps, dim=1).contiguous(memory_format=torch.channels_last)
-            y = F.conv2d(stacked, weight, self.bias, self.stride[1:], self.padding[1:])
-            if out is None:
-                out = x.new_empty(b, y.shape[1], d_out, y.shape[2], y.shape[3])
-            out[:, :, o] = y
-        assert out is not None
-        return out
+        return _per_depth_slice(
+            x,
+            d_out,
+            lambda o: (o * sd - 1, o * sd, o * sd + 1),
+            lambda s: F.conv2d(s, weight, self.bias, self.stride[1:], self.padding[1:]),
+        )
 
 
 class ConvTranspose3d(nn.ConvTranspose3d):
@@ -61,20 +86,14 @@ class ConvTranspose3d(nn.ConvTranspose3d):
             or not _depth_taps_supported(self.kernel_size, self.padding, self.dilation, self.groups)
         ):
             return super().forward(x, output_size)
-        b, c, d, h, w = x.shape
         # out[d] = sum_k convT2d(x[d + 1 - k], W[:, :, k]); stack taps k = 0, 1, 2 on channels.
         weight = torch.cat([self.weight[:, :, k] for k in range(3)], dim=0)  # (3Cin, Cout, kh, kw)
-        zeros = x.new_zeros(b, c, h, w)
-        out: torch.Tensor | None = None
-        for o in range(d):
-            taps = [x[:, :, i] if 0 <= i < d else zeros for i in (o + 1, o, o - 1)]
-            stacked = torch.cat(taps, dim=1).contiguous(memory_format=torch.channels_last)
-            y = F.conv_transpose2d(stacked, weight, self.bias, self.stride[1:], self.padding[1:], self.output_padding[1:])
-            if out is None:
-                out = x.new_empty(b, y.shape[1], d, y.shape[2], y.shape[3])
-            out[:, :, o] = y
-        assert out is not None
-        return out
+        return _per_depth_slice(
+            x,
+            x.shape[2],
+            lambda o: (o + 1, o, o - 1),
+            lambda s: F.conv_transpose2d(s, weight, self.bias, self.stride[1:], self.padding[1:], self.output_padding[1:]),
+        )
 
 
 class ConvBnReLU3d(nn.Sequential):
