@@ -21,7 +21,9 @@ import sys
 import threading
 import time
 from collections import OrderedDict
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
@@ -38,9 +40,11 @@ from zipmvs_ros.core.depth_range import DepthRangeEstimator
 from zipmvs_ros.core.errors import InputError, ZipMVSError
 from zipmvs_ros.core.frame import Frame
 from zipmvs_ros.core.frame_sync import FrameSync, ImageEvent
+from zipmvs_ros.core.fusion import DepthView, fuse_view
 from zipmvs_ros.core.keyframes import KeyframeBuffer, Reason
 from zipmvs_ros.core.poses import AddResult, camera_pose
 from zipmvs_ros.core.rectify import CameraModel, UndistorterCache
+from zipmvs_ros.core.voxel_map import VoxelMap
 from zipmvs_ros.ros.camera_info import camera_info_to_model, pinhole_camera_info
 from zipmvs_ros.ros.conversions import stamp_to_ns
 from zipmvs_ros.ros.images import UnsupportedEncodingError, array_to_image, depth_to_image, image_to_rgb
@@ -49,6 +53,9 @@ from zipmvs_ros.ros.node_worker import InferenceWorker
 from zipmvs_ros.ros.params import DYNAMIC, NodeConfig, declare_node_parameters, validate_changes
 from zipmvs_ros.ros.pointcloud import points_to_pointcloud2
 from zipmvs_ros.ros.poses import pose_msg_to_matrix
+
+if TYPE_CHECKING:  # the pipeline imports torch: loaded only when the node starts
+    from zipmvs_ros.core.pipeline import DepthEstimator, DepthResult
 
 NODE_NAME = "zipmvs_node"
 POSE_CLASSES = {"PoseStamped": PoseStamped, "PoseWithCovarianceStamped": PoseWithCovarianceStamped,
@@ -90,6 +97,7 @@ INPUT_COUNTERS = (
     "images", "poses", "camera_infos", "keyframes", "dropped_no_camera_info", "dropped_bad_encoding",
     "dropped_bad_image", "dropped_size_mismatch", "dropped_no_pose", "dropped_pending_overflow",
     "dropped_duplicate", "rejected_camera_info", "rejected_pose", "time_resets", "keyframes_without_sources",
+    "callback_errors",
 )
 WORKER_COUNTERS = ("depth_published", "inference_failed", "memory_over_budget")
 
@@ -135,13 +143,9 @@ class ZipMVSNode(Node):
         self._inference_s = LatencyWindow()
         self._peak_mb = float("nan")
         self._last_hw: tuple[int, int] | None = None
-        self._views: OrderedDict[int, object] = OrderedDict()
-        self._map = None
+        self._views: OrderedDict[int, DepthView] = OrderedDict()
+        self._map = VoxelMap(cfg.map_voxel_size, cfg.map_max_voxels) if cfg.map_enabled else None
         self._map_updates = 0
-        if cfg.map_enabled:
-            from zipmvs_ros.core.voxel_map import VoxelMap
-
-            self._map = VoxelMap(cfg.map_voxel_size, cfg.map_max_voxels)
         self._last_snapshot: dict[str, int] = {}
         self._stopping = threading.Event()
 
@@ -153,11 +157,11 @@ class ZipMVSNode(Node):
         self._pub_points = self.create_publisher(PointCloud2, "points", out_qos) if cfg.points_enabled else None
         self._pub_map = self.create_publisher(PointCloud2, "map_points", out_qos) if cfg.map_enabled else None
         self._pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
-        self.create_subscription(CameraInfo, "camera_info", self._on_camera_info, in_qos)
-        self.create_subscription(POSE_CLASSES[cfg.pose_type], "pose", self._on_pose, in_qos)
-        self.create_subscription(Image, "image", self._on_image, in_qos)
+        self.create_subscription(CameraInfo, "camera_info", self._guarded(self._on_camera_info), in_qos)
+        self.create_subscription(POSE_CLASSES[cfg.pose_type], "pose", self._guarded(self._on_pose), in_qos)
+        self.create_subscription(Image, "image", self._guarded(self._on_image), in_qos)
         steady = Clock(clock_type=ClockType.STEADY_TIME)
-        self.create_timer(HOUSEKEEPING_S, self._release_ready, clock=steady)
+        self.create_timer(HOUSEKEEPING_S, self._guarded(self._release_ready), clock=steady)
         self.create_timer(cfg.diagnostics_period_s, self._publish_diagnostics, clock=steady)
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
@@ -166,7 +170,7 @@ class ZipMVSNode(Node):
 
     # ----------------------------------------------------------------- start-up
 
-    def _build_estimator(self, cfg: NodeConfig):  # noqa: ANN202 - DepthEstimator, imported lazily
+    def _build_estimator(self, cfg: NodeConfig) -> DepthEstimator:
         """Load the network and check the memory budget (MemoryBudgetError when nothing fits)."""
         import torch
 
@@ -187,6 +191,17 @@ class ZipMVSNode(Node):
         return est
 
     # ----------------------------------------------------------------- callbacks
+
+    def _guarded(self, callback: Callable[..., None]) -> Callable[..., None]:
+        """Wrap a callback so that an unexpected error drops the input instead of ending spin()."""
+        def run(*args: object) -> None:
+            try:
+                callback(*args)
+            except Exception as err:  # noqa: BLE001 - nothing may kill the executor
+                self._in.inc("callback_errors")
+                self.get_logger().error(f"input dropped after an unexpected error in {callback.__name__}: "
+                                        f"{type(err).__name__}: {err}", throttle_duration_sec=self._throttle_s)
+        return run
 
     def _on_camera_info(self, msg: CameraInfo) -> None:
         self._in.inc("camera_infos")
@@ -349,21 +364,22 @@ class ZipMVSNode(Node):
         if self._map is not None:
             self._update_map(job, result, conf)
 
-    def _update_map(self, job: Job, result: object, conf: np.ndarray) -> None:
-        from zipmvs_ros.core.fusion import DepthView, fuse_view
-
+    def _update_map(self, job: Job, result: DepthResult, conf: np.ndarray) -> None:
+        """Fuse the new depth map against its sources' maps and add the consistent points to the map."""
         cfg = self.config
-        view = DepthView(result.depth, conf, result.K, job.ref.world_T_cam, job.ref.image)  # type: ignore[attr-defined]
+        view = DepthView(result.depth, conf, result.K, job.ref.world_T_cam, job.ref.image)
         sources = [self._views[s.stamp_ns] for s in job.sources if s.stamp_ns in self._views]
-        fused = fuse_view(view, sources, cfg.map_fusion)  # type: ignore[arg-type]
+        fused = fuse_view(view, sources, cfg.map_fusion)
         self._views[job.ref.stamp_ns] = view
         while len(self._views) > 2 * cfg.keyframes_max_size:
             self._views.popitem(last=False)
+        if self._map is None:
+            return
         if len(fused.xyz):
-            self._map.insert(fused.xyz, fused.rgb)  # type: ignore[union-attr]
+            self._map.insert(fused.xyz, fused.rgb)
         self._map_updates += 1
         if self._map_updates % cfg.map_publish_every == 0 and self._pub_map is not None:
-            xyz, rgb = self._map.cloud()  # type: ignore[union-attr]
+            xyz, rgb = self._map.cloud()
             self._pub_map.publish(points_to_pointcloud2(xyz, rgb, job.ref.stamp_ns, job.world_frame))
 
     def _on_job_error(self, job: Job, err: Exception) -> None:
