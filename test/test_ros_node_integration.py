@@ -228,7 +228,8 @@ def frames() -> list[Frame]:
 
 
 @pytest.fixture(scope="module")
-def node(ros_ctx: rclpy.Context, frames: list[Frame], tmp_path_factory: pytest.TempPathFactory) -> Iterator[RunningNode]:
+def node(ros_ctx: rclpy.Context, frames: list[Frame],
+         tmp_path_factory: pytest.TempPathFactory) -> Iterator[RunningNode]:
     """The node under test, started once; stopped with SIGTERM at the end (clean exit asserted)."""
     env = dict(os.environ)  # conftest's pytest_configure set localhost discovery and this run's domain
     log_path = tmp_path_factory.mktemp("zipmvs_node") / "node.log"
@@ -352,7 +353,8 @@ def test_replay_gives_stamped_accurate_depth_and_points(node: RunningNode, frame
     gt_z = ref.depth_gt[v[inside], u[inside]]
     ok = np.isfinite(gt_z)
     map_err = float(np.median(np.abs(pts[inside, 2][ok] - gt_z[ok]) / gt_z[ok]))
-    print(f"map_points: {maps[-1].width} voxels, {int(ok.sum())} seen by the last keyframe, median rel. error {map_err:.3f}")
+    print(f"map_points: {maps[-1].width} voxels, {int(ok.sum())} seen by the last keyframe, "
+          f"median rel. error {map_err:.3f}")
     assert ok.sum() > 50 and map_err < MAX_MEDIAN_REL_ERROR
 
 

@@ -66,7 +66,8 @@ class DepthRangeConfig:
     def __post_init__(self) -> None:
         if self.mode not in MODES:
             raise ConfigError(f"depth range mode must be one of {MODES}, got {self.mode!r}")
-        if not (math.isfinite(self.depth_min) and math.isfinite(self.depth_max) and 0 < self.depth_min < self.depth_max):
+        finite = math.isfinite(self.depth_min) and math.isfinite(self.depth_max)
+        if not (finite and 0 < self.depth_min < self.depth_max):
             raise ConfigError(
                 f"need 0 < depth_min < depth_max (finite), got depth_min={self.depth_min}, depth_max={self.depth_max}"
             )

@@ -356,7 +356,8 @@ class ZipMVSNode(Node):
             if result.peak_mb > cfg.max_memory_mb:
                 self._out.inc("memory_over_budget")
                 self.get_logger().warning(f"measured inference peak {result.peak_mb:.0f} MB exceeds "
-                                          f"max_memory_mb={cfg.max_memory_mb:g}", throttle_duration_sec=self._throttle_s)
+                                          f"max_memory_mb={cfg.max_memory_mb:g}",
+                                          throttle_duration_sec=self._throttle_s)
         if self._pub_points is not None:
             xyz, rgb = depth_points(result.depth, conf, result.K, ref.world_T_cam, ref.image,
                                     cfg.points_min_confidence, cfg.points_stride)
