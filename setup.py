@@ -39,6 +39,7 @@ setup(
         "console_scripts": [
             "zipmvs-demo = zipmvs_ros.tools.demo:main",
             "zipmvs-bench = zipmvs_ros.tools.bench:main",
+            "zipmvs-bench-node = zipmvs_ros.tools.bench_node:main",
             "zipmvs-train = zipmvs_ros.tools.train:main",
             "zipmvs-gpu-suite = zipmvs_ros.tools.gpu_suite:main",
             "zipmvs-plot-training = zipmvs_ros.tools.plot_training:main",
