@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 import time
 from pathlib import Path
@@ -70,6 +71,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--height", type=_positive_int, default=None, help="fixed inference height (with --width)")
     g.add_argument("--width", type=_positive_int, default=None, help="fixed inference width (with --height)")
     g.add_argument("--max-memory-mb", type=_positive_float, default=None, help="peak memory budget per depth map")
+    g.add_argument("--threads", type=_positive_int, default=None, help="CPU threads of torch (default: torch's)")
     g.add_argument("--memory", choices=("auto", "all", "first", "off"), default="auto",
                    help="peak-memory measurement: every view (all), first view per configuration, or off; "
                         "auto = all on CUDA, first on CPU")
@@ -168,7 +170,11 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     from zipmvs_ros.data.inputs import BagTopics, InputKind, load_input
     from zipmvs_ros.data.result_bag import ResultView, write_result_mcap
 
+    import torch
+
     t_start = time.perf_counter()
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
     inference_hw = _inference_hw(args)
     fusion = FusionConfig(conf_threshold=args.conf_threshold, geo_pixel=args.geo_pixel, geo_depth=args.geo_depth,
                           min_consistent=args.min_consistent)
@@ -217,6 +223,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                       "world_frame": scene.world_frame},
             "weights": weights,
             "device": str(estimator.device),
+            "torch_threads": torch.get_num_threads(),
+            "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY"),
             "wall_time_s": round(time.perf_counter() - t_start, 2),
             "outputs": outputs + ["summary.json"],
         }
@@ -239,6 +247,11 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point of zipmvs-reconstruct. Returns the exit status (0 ok, 1 error, 2 usage, 130 interrupt)."""
     args = build_parser().parse_args(argv)
     setup_logging(args.verbose)
+    # OpenMP threads that spin while waiting make a 2-thread forward 10-30x slower when another
+    # process keeps the cores busy (measured here: 14 s instead of 0.4 s at 256x320). Sleeping
+    # waits cost next to nothing on an idle machine. Takes effect only before torch is loaded;
+    # an OMP_WAIT_POLICY set by the user wins.
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     try:
         summary = run(args)
     except KeyboardInterrupt:
