@@ -181,11 +181,15 @@ def test_cli_on_a_result_dir(tmp_path: Path, capsys: pytest.CaptureFixture[str])
     write_ply(result / "fused.ply", xyz, rgb)
     (result / "summary.json").write_text(json.dumps({"views": [{"id": f.name} for f in frames]}))
     args = [str(result), str(bag), "--render", str(tmp_path / "c.png"), "--render-error", str(tmp_path / "e.png"),
-            "--json", str(tmp_path / "m.json"), "--size", "60x80"]
+            "--render-gt", str(tmp_path / "g.png"), "--json", str(tmp_path / "m.json"), "--size", "60x80"]
     assert cloud_eval.main(args) == 0
     metrics = json.loads(capsys.readouterr().out)
     assert metrics["accuracy_mean"] == pytest.approx(0.0, abs=1e-6)
     assert metrics["completeness_mean"] == pytest.approx(0.0, abs=1e-6)
     assert json.loads((tmp_path / "m.json").read_text())["n_gt"] == metrics["n_gt"]
-    assert (tmp_path / "c.png").stat().st_size > 0 and (tmp_path / "e.png").stat().st_size > 0
+    import cv2
+
+    pictures = [cv2.imread(str(tmp_path / n)) for n in ("c.png", "e.png", "g.png")]
+    assert all(p is not None and p.shape == (60, 80, 3) for p in pictures)
+    assert all((p < 250).any() for p in pictures)  # something drawn on the white background
     assert cloud_eval.main([str(tmp_path / "none"), str(bag)]) == 1

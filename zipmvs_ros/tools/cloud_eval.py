@@ -412,6 +412,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--render", type=Path, default=None, help="write a picture of the cloud (PNG)")
     p.add_argument("--render-error", type=Path, default=None,
                    help="write a picture coloured by distance to GT (PNG)")
+    p.add_argument("--render-gt", type=Path, default=None,
+                   help="write a picture of the ground-truth cloud from the same viewpoint (PNG)")
     p.add_argument("--size", default="480x640", help="picture size HxW (default 480x640)")
     p.add_argument("--json", type=Path, default=None, help="also write the metrics to this file")
     return p
@@ -438,11 +440,14 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(out, indent=1))
         if args.json is not None:
             args.json.write_text(json.dumps(out, indent=1) + "\n")
-        if args.render is not None or args.render_error is not None:
+        if args.render is not None or args.render_error is not None or args.render_gt is not None:
             K, pose = overview_camera(cloud.xyz, [f.world_T_cam for f in refs], (h, w))
             if args.render is not None:
                 rgb = cloud.rgb if cloud.rgb is not None else np.full(cloud.xyz.shape, 200, np.uint8)
                 save_png(args.render, render_cloud(cloud.xyz, rgb, K, pose, (h, w), normals=cloud.normals))
+            if args.render_gt is not None:
+                gt_pts, gt_rgb = gt_cloud(refs, pixel_stride=2)
+                save_png(args.render_gt, render_cloud(gt_pts, gt_rgb, K, pose, (h, w)))
             if args.render_error is not None:
                 gt_pts = _prepare(gt_xyz, metrics.voxel, args.max_points, np.random.default_rng(0))
                 dist = nearest_distances(cloud.xyz, gt_pts, metrics.max_dist)

@@ -73,6 +73,8 @@ def main(argv: list[str] | None = None) -> int:
     if not bag.exists():
         print(f"error: demo bag {bag} not found; run from a source checkout or pass --bag", file=sys.stderr)
         return 1
+    for stale in ("cloud.png", "evaluation.json"):  # written after the reconstruction; never mix runs
+        (args.out / stale).unlink(missing_ok=True)
     rc = reconstruct.main([
         str(bag), "--out", str(args.out), "--overwrite", "--height", str(args.height), "--width", str(args.width),
         "--num-views", str(args.num_views), "--min-intensity", str(args.min_intensity), "--device", args.device,
