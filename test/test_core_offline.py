@@ -108,7 +108,8 @@ class TestViewSelection:
         assert ranked[0] == [3, 1]  # duplicates dropped
         assert ranked[2] == [4]  # self dropped
 
-    def test_empty_pair_list_falls_back_to_neighbours(self, frames: list[Frame], caplog: pytest.LogCaptureFixture) -> None:
+    def test_empty_pair_list_falls_back_to_neighbours(self, frames: list[Frame],
+                                                      caplog: pytest.LogCaptureFixture) -> None:
         pairs = [[], [(0, 1.0)], [(0, 1.0)], [(0, 1.0)], [(0, 1.0)]]
         with caplog.at_level(logging.WARNING):
             ranked = rank_sources(frames, RANGES, pairs)

@@ -25,8 +25,10 @@ from zipmvs_ros.tools import demo, reconstruct
 
 REPO = Path(__file__).resolve().parents[1]
 HW = (64, 80)
+# The CPU memory profiler costs seconds per view at this size; one thread avoids OpenMP spin-waits
+# on a busy machine (OMP_WAIT_POLICY cannot be changed once pytest has loaded torch).
 FAST = ["--height", "64", "--width", "80", "--num-views", "3", "--min-consistent", "1", "--no-progress",
-        "--memory", "off"]  # the CPU memory profiler costs seconds per view at this size
+        "--memory", "off", "--threads", "1"]
 
 
 @pytest.fixture(scope="module")
@@ -170,6 +172,15 @@ def test_bad_inputs_rejected(scene: dict, tmp_path: Path, caplog: pytest.LogCapt
     assert not out.exists()
 
 
+def test_threads_apply_to_the_call_only(scene: dict, tmp_path: Path) -> None:
+    import torch
+
+    before = torch.get_num_threads()
+    assert reconstruct.main([str(scene["mvs"]), "--out", str(tmp_path / "o"), *FAST, "--views", "0"]) == 0
+    assert json.loads((tmp_path / "o" / "summary.json").read_text())["torch_threads"] == 1
+    assert torch.get_num_threads() == before
+
+
 def test_existing_result_is_kept_without_overwrite(scene: dict, tmp_path: Path,
                                                    caplog: pytest.LogCaptureFixture) -> None:
     out = tmp_path / "out"
@@ -194,7 +205,7 @@ def test_console_entry_usage_and_error(tmp_path: Path) -> None:
 def test_demo_on_small_bag(scene: dict, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "demo"
     args = ["--bag", str(scene["bag"]), "--out", str(out), "--height", "64", "--width", "80", "--num-views", "3",
-            "--min-intensity", "0", "--no-progress"]
+            "--min-intensity", "0", "--no-progress", "--threads", "1"]
     (out / "depth").mkdir(parents=True)  # an earlier demo result is replaced
     (out / "depth" / "00000099.npy").write_bytes(b"stale")
     (out / "summary.json").write_text("{}")

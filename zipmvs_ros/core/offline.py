@@ -494,9 +494,7 @@ def write_view_files(out: ResultDir, frames: Sequence[Frame], rec: Reconstructio
 
 def write_cloud(out: ResultDir, rec: Reconstruction) -> Path:
     """fused.ply: binary little-endian x y z (+ nx ny nz) + red green blue."""
-    path = write_ply(out.path("fused.ply"), rec.xyz, rec.rgb, rec.normals)
-    path.chmod(0o644)  # the atomic writer creates 0600 files; a result is meant to be shared
-    return path
+    return write_ply(out.path("fused.ply"), rec.xyz, rec.rgb, rec.normals)
 
 
 def summary_dict(frames: Sequence[Frame], depth_ranges: Sequence[tuple[float, float]], rec: Reconstruction,

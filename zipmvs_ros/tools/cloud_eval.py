@@ -11,8 +11,9 @@ few wild outliers cannot dominate the means; the fraction of points within ``max
 within finer thresholds is reported too (precision / recall as in Tanks and Temples). Both
 clouds are first voxel-downsampled at ``voxel`` (DTU evaluates at a fixed point density) and,
 when larger than ``max_points``, randomly subsampled (fixed seed) to bound the time of the
-nearest-neighbour search (a voxel hash, exact up to ``max_dist``: :func:`nearest_distances`). ``scene_size`` is the diagonal of the ground truth's 1st-99th percentile bounding box;
-every distance is also given relative to it.
+nearest-neighbour search (a voxel hash, exact up to ``max_dist``: :func:`nearest_distances`).
+``scene_size`` is the diagonal of the ground truth's 1st-99th percentile bounding box; every
+distance is also given relative to it.
 
 Ground truth comes from an input with depth maps (the shipped bags' ``/camera/depth_gt``, an
 MVSNet folder's ``depth_gt/``): the GT depth of the reconstructed reference views, lifted to the

@@ -37,6 +37,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--num-views", type=int, default=5, help="images per depth map")
     p.add_argument("--min-intensity", type=int, default=10, help="do not fuse darker pixels (black sky)")
     p.add_argument("--device", default="cpu", help="torch device")
+    p.add_argument("--threads", type=int, default=None, help="CPU threads of torch (default: torch's)")
     p.add_argument("--no-eval", action="store_true", help="skip the comparison with ground truth")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
@@ -79,6 +80,7 @@ def main(argv: list[str] | None = None) -> int:
         str(bag), "--out", str(args.out), "--overwrite", "--height", str(args.height), "--width", str(args.width),
         "--num-views", str(args.num_views), "--min-intensity", str(args.min_intensity), "--device", args.device,
         *(["--no-progress"] if args.no_progress else []),
+        *(["--threads", str(args.threads)] if args.threads is not None else []),
     ])
     if rc != 0:
         return rc

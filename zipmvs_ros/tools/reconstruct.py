@@ -161,7 +161,22 @@ def _progress(total: int, disabled: bool) -> Any:
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
-    """Do the reconstruction described by parsed ``args``; return the summary written."""
+    """Do the reconstruction described by parsed ``args``; return the summary written.
+
+    ``--threads`` applies to this call only (torch's thread count is restored afterwards).
+    """
+    import torch
+
+    threads_before = torch.get_num_threads()
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
+    try:
+        return _run(args)
+    finally:
+        torch.set_num_threads(threads_before)
+
+
+def _run(args: argparse.Namespace) -> dict[str, Any]:
     from zipmvs_ros.core.fusion import FusionConfig
     from zipmvs_ros.core.offline import (OfflineConfig, ResultDir, estimate_views, fuse_views, rank_sources,
                                          select_references, summary_dict, write_cloud, write_summary,
@@ -173,8 +188,6 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     import torch
 
     t_start = time.perf_counter()
-    if args.threads is not None:
-        torch.set_num_threads(args.threads)
     inference_hw = _inference_hw(args)
     fusion = FusionConfig(conf_threshold=args.conf_threshold, geo_pixel=args.geo_pixel, geo_depth=args.geo_depth,
                           min_consistent=args.min_consistent)
