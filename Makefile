@@ -12,6 +12,8 @@ PYTEST_ARGS ?=
 # Every rclpy process started from here stays on this machine, on its own domain.
 export ROS_AUTOMATIC_DISCOVERY_RANGE := LOCALHOST
 export ROS_DOMAIN_ID ?= $(shell echo $$(( ($$$$ % 90) + 5 )))
+# Idle OpenMP threads sleep instead of spinning, so the node, replay and tests share the cores.
+export OMP_WAIT_POLICY ?= PASSIVE
 
 .PHONY: install test demo bench clean
 

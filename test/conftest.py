@@ -20,6 +20,9 @@ def _domain_for(pid: int) -> int:
 
 
 def pytest_configure(config: pytest.Config) -> None:
+    # OpenMP threads that spin while waiting starve the other processes a test starts (node,
+    # replay) on a small machine: a 0.4 s forward took 14 s with spinning threads.
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
     os.environ["ROS_DOMAIN_ID"] = str(_domain_for(os.getpid()))
     os.environ.setdefault("ROS_LOG_DIR", str(Path(os.environ.get("TMPDIR", "/tmp")) / f"zipmvs-ros-log-{os.getpid()}"))
