@@ -95,7 +95,9 @@ def group_correlation(ref_feature: torch.Tensor, warped: torch.Tensor, groups: i
     """
     b, c, d, h, w = warped.shape
     ref = ref_feature.view(b, groups, c // groups, 1, h, w)
-    product = warped.view(b, groups, c // groups, d, h, w) * ref
+    grouped = warped.view(b, groups, c // groups, d, h, w)
+    # Without autograd the warped chunk is a temporary: multiply in place (no new allocation).
+    product = grouped * ref if torch.is_grad_enabled() else grouped.mul_(ref)
     return product.mean(dim=2)
 
 

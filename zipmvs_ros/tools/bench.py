@@ -64,7 +64,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dtype", default="fp32", help="comma list of fp32, fp16, bf16 (reduced precision on CUDA)")
     p.add_argument("--repeat", type=int, default=5)
     p.add_argument("--warmup", type=int, default=1)
-    X
+    p.add_argument("--source-features", choices=("cache", "offload", "recompute"), default=None, help="override the model's mode")
     p.add_argument("--weights", type=Path, default=None, help="checkpoint (default: shipped weights)")
     p.add_argument("--pipeline", action="store_true", help="time DepthEstimator.estimate on Frames (resize, copies) instead of the bare network")
     p.add_argument("--no-memory", action="store_true", help="skip the peak-memory run")
