@@ -27,7 +27,7 @@ REPO = Path(__file__).resolve().parents[1]
 HW = (64, 80)
 # The CPU memory profiler costs seconds per view at this size; one thread avoids OpenMP spin-waits
 # on a busy machine (OMP_WAIT_POLICY cannot be changed once pytest has loaded torch).
-FAST = ["--height", "64", "--width", "80", "--num-views", "3", "--min-consistent", "1", "--no-progress",
+FAST = ["--height", "64", "--width", "80", "--num-views", "3", "--min-consistent", "1", "--conf-threshold", "0.0", "--no-progress",
         "--memory", "off", "--threads", "1"]
 
 
@@ -205,7 +205,7 @@ def test_console_entry_usage_and_error(tmp_path: Path) -> None:
 def test_demo_on_small_bag(scene: dict, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "demo"
     args = ["--bag", str(scene["bag"]), "--out", str(out), "--height", "64", "--width", "80", "--num-views", "3",
-            "--min-intensity", "0", "--no-progress", "--threads", "1"]
+            "--min-intensity", "0", "--conf-threshold", "0.0", "--min-consistent", "1", "--no-progress", "--threads", "1"]
     (out / "depth").mkdir(parents=True)  # an earlier demo result is replaced
     (out / "depth" / "00000099.npy").write_bytes(b"stale")
     (out / "summary.json").write_text("{}")

@@ -53,7 +53,7 @@ class FusionConfig:
             interpolation weight on valid (finite, positive) neighbours, in (0, 1].
     """
 
-    conf_threshold: float = 0.5
+    conf_threshold: float = 0.3
     geo_pixel: float = 1.0
     geo_depth: float = 0.01
     min_consistent: int = 3

@@ -58,7 +58,8 @@ class LevelOutput:
 
 @dataclass
 class ZipMVSOutput:
-    """Final outputs: depth (B, 1, H, W) refined, confidence (B, 1, H, W), and every level."""
+    """Final outputs: depth (B, 1, H, W) refined, confidence (B, 1, H, W) (the product of the
+    per-level confidences, nearest-upsampled), and every level."""
 
     depth: torch.Tensor
     confidence: torch.Tensor
@@ -258,5 +259,11 @@ class ZipMVS(nn.Module):
         del src_features, ref_feats, feat
         full = self.refine(images[:, 0], depth, d_min, d_max)
         full = torch.maximum(torch.minimum(full, d_max.view(-1, 1, 1, 1)), d_min.view(-1, 1, 1, 1))
-        conf_full = F.interpolate(conf, size=full.shape[2:], mode="nearest")
+        # Output confidence: the product of the three levels' confidences. Level 3 is the only
+        # stage that sees the whole depth range (3 of 48 hypotheses); at levels 2 and 1, 3 of 5
+        # hypotheses hold nearly all the mass by construction, so alone they cannot flag a wrong
+        # coarse estimate. A pixel is trusted when every stage was sure of it.
+        conf_full = torch.ones_like(full)
+        for level_out in levels.values():
+            conf_full = conf_full * F.interpolate(level_out.confidence, size=full.shape[2:], mode="nearest")
         return ZipMVSOutput(depth=full, confidence=conf_full, levels=levels)

@@ -36,6 +36,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--width", type=int, default=320, help="inference width")
     p.add_argument("--num-views", type=int, default=5, help="images per depth map")
     p.add_argument("--min-intensity", type=int, default=10, help="do not fuse darker pixels (black sky)")
+    p.add_argument("--conf-threshold", type=float, default=0.3, help="fuse pixels with confidence above this")
+    p.add_argument("--min-consistent", type=int, default=3, help="fuse pixels consistent with at least this many views")
     p.add_argument("--device", default="cpu", help="torch device")
     p.add_argument("--threads", type=int, default=None, help="CPU threads of torch (default: torch's)")
     p.add_argument("--no-eval", action="store_true", help="skip the comparison with ground truth")
@@ -79,6 +81,7 @@ def main(argv: list[str] | None = None) -> int:
     rc = reconstruct.main([
         str(bag), "--out", str(args.out), "--overwrite", "--height", str(args.height), "--width", str(args.width),
         "--num-views", str(args.num_views), "--min-intensity", str(args.min_intensity), "--device", args.device,
+        "--conf-threshold", str(args.conf_threshold), "--min-consistent", str(args.min_consistent),
         *(["--no-progress"] if args.no_progress else []),
         *(["--threads", str(args.threads)] if args.threads is not None else []),
     ])

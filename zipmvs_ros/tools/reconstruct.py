@@ -83,7 +83,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--max-frames", type=_positive_int, default=None, help="use at most this many input images")
 
     g = p.add_argument_group("fusion")
-    g.add_argument("--conf-threshold", type=float, default=0.5, help="keep pixels with confidence above this")
+    g.add_argument("--conf-threshold", type=float, default=0.3, help="keep pixels with confidence above this")
     g.add_argument("--geo-pixel", type=float, default=1.0, help="largest reprojection error (pixels)")
     g.add_argument("--geo-depth", type=float, default=0.01, help="largest relative depth difference")
     g.add_argument("--min-consistent", type=int, default=3, help="least number of consistent source views")
