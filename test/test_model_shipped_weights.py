@@ -18,12 +18,12 @@ from zipmvs_ros.training.metrics import depth_metrics
 HW = (128, 160)
 VIEWS = 5
 SEED = HELDOUT_SEEDS[1]  #: one fixed held-out scene per family
-# interim checkpoint of runs/synth128 (2026-12-13), measured at 128x160, 5 views, seed HELDOUT_SEEDS[1]:
-#   space abs_rel 0.191, within 5 % 0.183; ground 0.248, 0.235; object 0.133, 0.336
-MAX_ABS_REL = {"space": 0.30, "ground": 0.35, "object": 0.22}
-MIN_WITHIN_5PCT = {"space": 0.12, "ground": 0.15, "object": 0.22}
-#: abs rel must be at most this share of a constant guess (the bracket's midpoint); measured 0.28 / 0.31 / 0.40
-MAX_RATIO_TO_CONSTANT = 0.6
+# shipped weights (phase 2, 3800 iterations; 2026-12-13), measured at 128x160, 5 views, seed HELDOUT_SEEDS[1]:
+#   space abs_rel 0.049, within 5 % 0.641; ground 0.206, 0.417; object 0.034, 0.825
+MAX_ABS_REL = {"space": 0.09, "ground": 0.30, "object": 0.07}
+MIN_WITHIN_5PCT = {"space": 0.50, "ground": 0.30, "object": 0.70}
+#: abs rel must be at most this share of a constant guess (the bracket's midpoint); measured 0.07 / 0.26 / 0.10
+MAX_RATIO_TO_CONSTANT = 0.4
 
 
 @pytest.fixture(scope="module")

@@ -9,8 +9,6 @@ Inputs (view 0 is the reference):
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Callable
-
 import torch
 from torch import nn
 from torch.nn import functional as F
@@ -32,7 +30,34 @@ from zipmvs_ros.model.refine import DepthRefinement
 from zipmvs_ros.model.regression import hypothesis_confidence, regress_depth
 from zipmvs_ros.model.regularization import CostRegularization
 
-SourceFeatures = Callable[[int, int], torch.Tensor]
+class SourceFeatures:
+    """Source-view pyramid features per the config's ``source_features`` mode.
+
+    ``get(i, level)`` returns source i's feature at ``level``; ``release(level)`` drops what is
+    kept for a level that is done (the coarse levels are finished before the finest starts).
+    """
+
+    def __init__(self, fpn: nn.Module, images: torch.Tensor, mode: str) -> None:
+        self._fpn = fpn
+        self._images = images
+        self._device = images.device
+        self._mode = "cache" if mode == "offload" and images.device.type == "cpu" else mode
+        self._kept: list[dict[int, torch.Tensor]] = []
+        if self._mode in ("cache", "offload"):
+            for i in range(images.shape[1] - 1):
+                feats = fpn(images[:, i + 1])
+                if self._mode == "offload":
+                    feats = {lvl: f.to("cpu", non_blocking=True) for lvl, f in feats.items()}
+                self._kept.append(feats)
+
+    def get(self, i: int, level: int) -> torch.Tensor:
+        if self._mode == "recompute":
+            return self._fpn(self._images[:, i + 1])[level]
+        return self._kept[i][level].to(self._device, non_blocking=True)
+
+    def release(self, level: int) -> None:
+        for feats in self._kept:
+            feats.pop(level, None)
 
 
 @dataclass
@@ -127,22 +152,6 @@ class ZipMVS(nn.Module):
         if min(images.shape[3:]) < 16:
             raise InputError(f"images must be at least 16 x 16 pixels, got {tuple(images.shape[3:])}")
 
-    def _source_features(self, images: torch.Tensor) -> SourceFeatures:
-        """Return f(source_index, level) -> (B, C_l, h_l, w_l) per the config's cache mode."""
-        n_src = images.shape[1] - 1
-        mode = self.config.source_features
-        if mode == "cache" or (mode == "offload" and images.device.type == "cpu"):
-            cache = [self.fpn(images[:, i + 1]) for i in range(n_src)]
-            return lambda i, level: cache[i][level]
-        if mode == "offload":
-            device = images.device
-            host = [
-                {lvl: f.to("cpu", non_blocking=True) for lvl, f in self.fpn(images[:, i + 1]).items()}
-                for i in range(n_src)
-            ]
-            return lambda i, level: host[i][level].to(device, non_blocking=True)
-        return lambda i, level: self.fpn(images[:, i + 1])[level]
-
     def _aggregate(
         self,
         level: int,
@@ -167,7 +176,7 @@ class ZipMVS(nn.Module):
         weight_sum: torch.Tensor | None = None
         used_weights: list[torch.Tensor] = []
         for i in range(src_T_ref.shape[1]):
-            src = src_features(i, level)
+            src = src_features.get(i, level)
             geom = make_geometry(K_l[:, 0], K_l[:, i + 1], src_T_ref[:, i], (h, w), tuple(src.shape[2:]))
             parts: list[torch.Tensor] = []
             weight: torch.Tensor | None = None
@@ -193,7 +202,9 @@ class ZipMVS(nn.Module):
             else:
                 weighted_sum += contrib
                 weight_sum = weight_sum + weight
-            del contrib
+            # Drop this view's feature and geometry before the next view's are made (with
+            # "recompute" they would otherwise overlap the next pyramid pass).
+            del contrib, src, geom
         assert weighted_sum is not None and weight_sum is not None
         return weighted_sum / weight_sum.clamp_min(1e-6).unsqueeze(2), used_weights
 
@@ -227,13 +238,14 @@ class ZipMVS(nn.Module):
         Ks = intrinsics.float()
 
         ref_feats = self.fpn(images[:, 0])
-        src_features = self._source_features(images)
+        src_features = SourceFeatures(self.fpn, images, cfg.source_features)
         levels: dict[int, LevelOutput] = {}
 
         # Level 3: uniform inverse-depth sweep; view weights computed here and reused below.
         f3 = ref_feats[3]
         hyp = uniform_inverse_hypotheses(d_min, d_max, cfg.coarse_hypotheses, tuple(f3.shape[2:]))
         cost, weights = self._aggregate(3, f3, hyp, src_features, Ks, src_T_ref, None)
+        src_features.release(3)
         depth, conf, prob = self._regress(3, cost, hyp)
         del cost
         levels[3] = LevelOutput(depth, conf, hyp, prob)
@@ -250,6 +262,7 @@ class ZipMVS(nn.Module):
                 hyp = torch.cat([hyp, spec], dim=1)
             hyp = hyp.sort(dim=1).values
             cost, _ = self._aggregate(level, feat, hyp, src_features, Ks, src_T_ref, weights)
+            src_features.release(level)
             depth, conf, prob = self._regress(level, cost, hyp)
             del cost
             levels[level] = LevelOutput(depth, conf, hyp, prob, spec, coeff)

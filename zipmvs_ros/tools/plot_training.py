@@ -23,6 +23,8 @@ COLOURS = {
     "level3": (160, 80, 200),
     "speculative1": (240, 150, 30),
     "speculative2": (120, 120, 120),
+    "abs rel": (220, 50, 50),
+    "share not within 2%": (50, 120, 220),
 }
 
 
@@ -42,7 +44,7 @@ def draw_panel(series: dict[str, tuple[np.ndarray, np.ndarray]], title: str, log
     """One chart: series name -> (x, y). Returns (H, W, 3) uint8 RGB."""
     h, w = size
     img = np.full((h, w, 3), 255, np.uint8)
-    left, right, top, bottom = 70, 150, 30, 40
+    left, right, top, bottom = 70, 150 if w <= 640 else 230, 30, 40
     xs = np.concatenate([x for x, _ in series.values()])
     ys = np.concatenate([y for _, y in series.values()])
     ys = ys[np.isfinite(ys) & (ys > 0 if log_y else np.isfinite(ys))]
@@ -106,10 +108,10 @@ def main(argv: list[str] | None = None) -> int:
         vrows = [json.loads(line) for line in val.read_text().splitlines() if line.strip()]
         vx = np.array([r["step"] for r in vrows], float)
         vseries = {
-            "refined": (vx, np.array([r["abs_rel"] for r in vrows], float)),
-            "level1": (vx, np.array([1 - r["within_2pct"] for r in vrows], float)),
+            "abs rel": (vx, np.array([r["abs_rel"] for r in vrows], float)),
+            "share not within 2%": (vx, np.array([1 - r["within_2pct"] for r in vrows], float)),
         }
-        panel = draw_panel(vseries, "validation: abs rel (red), share NOT within 2% (blue)", log_y=True)
+        panel = draw_panel(vseries, "validation (16 scenes, refined depth)", log_y=True, size=(360, 720))
         panels.append(panel)
     save_png(args.out, np.concatenate(panels, axis=0))
     print(f"wrote {args.out}")
