@@ -31,6 +31,7 @@ import numpy as np
 from zipmvs_ros.core.camera import invert_pose, validate_intrinsics, validate_pose
 from zipmvs_ros.core.errors import InputError
 from zipmvs_ros.core.frame import Frame
+from zipmvs_ros.data.mvsnet_format import read_numbered_lines
 
 LOG = logging.getLogger(__name__)
 
@@ -105,12 +106,7 @@ def read_par_file(path: str | Path) -> list[ParCamera]:
         (wrong count, wrong number of values, non-numbers, invalid K or rotation).
     """
     path = Path(path)
-    try:
-        lines = [(i + 1, ln) for i, ln in enumerate(path.read_text().splitlines()) if ln.strip()]
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(f"cannot read camera file {path}: {exc}") from exc
-    if not lines:
-        raise InputError(f"{path}: empty camera file")
+    lines = read_numbered_lines(path, "camera file")
     try:
         count = int(lines[0][1].strip())
     except ValueError as exc:

@@ -242,15 +242,21 @@ def write_cam_file(path: str | Path, K: np.ndarray, world_T_cam: np.ndarray, d_m
 # pair.txt
 # ------------------------------------------------------------------------------------------------
 
+def read_numbered_lines(path: Path, what: str) -> list[tuple[int, str]]:
+    """Non-empty lines of a text file with their 1-based line numbers; InputError if unreadable or empty."""
+    try:
+        lines = [(i + 1, ln) for i, ln in enumerate(path.read_text().splitlines()) if ln.strip()]
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"cannot read {what} {path}: {exc}") from exc
+    if not lines:
+        raise InputError(f"{path}: empty {what}")
+    return lines
+
+
 def read_pair_file(path: str | Path) -> tuple[list[int], dict[int, list[tuple[int, float]]]]:
     """Parse pair.txt into (view ids in file order, {view id: [(source id, score), ...]})."""
     path = Path(path)
-    try:
-        lines = [(i + 1, ln) for i, ln in enumerate(path.read_text().splitlines()) if ln.strip()]
-    except OSError as exc:
-        raise InputError(f"cannot read pair file {path}: {exc}") from exc
-    if not lines:
-        raise InputError(f"{path}: empty pair file")
+    lines = read_numbered_lines(path, "pair file")
     try:
         n = int(lines[0][1].strip())
     except ValueError as exc:
