@@ -18,11 +18,11 @@ from zipmvs_ros.training.metrics import depth_metrics
 HW = (128, 160)
 VIEWS = 5
 SEED = HELDOUT_SEEDS[1]  #: one fixed held-out scene per family
-# shipped weights (phase 2, 3800 iterations; 2026-12-13), measured at 128x160, 5 views, seed HELDOUT_SEEDS[1]:
-#   space abs_rel 0.049, within 5 % 0.641; ground 0.206, 0.417; object 0.034, 0.825
+# shipped weights (phase 3, 4500 iterations; 2026-12-13), measured at 128x160, 5 views, seed HELDOUT_SEEDS[1]:
+#   space abs_rel 0.049, within 5 % 0.645; ground 0.222, 0.378; object 0.038, 0.815
 MAX_ABS_REL = {"space": 0.09, "ground": 0.30, "object": 0.07}
 MIN_WITHIN_5PCT = {"space": 0.50, "ground": 0.30, "object": 0.70}
-#: abs rel must be at most this share of a constant guess (the bracket's midpoint); measured 0.07 / 0.26 / 0.10
+#: abs rel must be at most this share of a constant guess (the bracket's midpoint); measured 0.07 / 0.28 / 0.12
 MAX_RATIO_TO_CONSTANT = 0.4
 
 

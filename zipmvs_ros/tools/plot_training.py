@@ -44,7 +44,7 @@ def draw_panel(series: dict[str, tuple[np.ndarray, np.ndarray]], title: str, log
     """One chart: series name -> (x, y). Returns (H, W, 3) uint8 RGB."""
     h, w = size
     img = np.full((h, w, 3), 255, np.uint8)
-    left, right, top, bottom = 70, 150 if w <= 640 else 230, 30, 40
+    left, right, top, bottom = 70, 230, 30, 40
     xs = np.concatenate([x for x, _ in series.values()])
     ys = np.concatenate([y for _, y in series.values()])
     ys = ys[np.isfinite(ys) & (ys > 0 if log_y else np.isfinite(ys))]
@@ -102,7 +102,7 @@ def main(argv: list[str] | None = None) -> int:
     for name in COLOURS:
         if rows and name in rows[0]:
             series[name] = (steps, smooth(np.array([r.get(name, math.nan) for r in rows], float), args.window))
-    panels = [draw_panel(series, f"training loss (relative L1, moving mean of {args.window})", log_y=True)]
+    panels = [draw_panel(series, f"training loss (relative L1, moving mean of {args.window})", log_y=True, size=(360, 720))]
     val = args.run_dir / "val_log.jsonl"
     if val.is_file():
         vrows = [json.loads(line) for line in val.read_text().splitlines() if line.strip()]
