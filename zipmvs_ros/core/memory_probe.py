@@ -7,7 +7,6 @@ taken (allocations made before the call are not counted, as on CUDA).
 """
 from __future__ import annotations
 
-import os
 import resource
 from dataclasses import dataclass
 from typing import Any, Callable
@@ -65,13 +64,3 @@ def measure_peak(fn: Callable[[], Any], device: torch.device | str = "cpu") -> t
         return result, PeakMemory(int(peak), _rss_high_water())
     result, peak = _cpu_peak(fn)
     return result, PeakMemory(int(peak), _rss_high_water())
-
-
-def current_rss_bytes() -> int:
-    """Resident set size of this process now (Linux /proc), 0 where unavailable."""
-    try:
-        with open(f"/proc/{os.getpid()}/statm", encoding="ascii") as fh:
-            pages = int(fh.read().split()[1])
-        return pages * os.sysconf("SC_PAGE_SIZE")
-    except (OSError, ValueError, IndexError):
-        return 0

@@ -5,7 +5,6 @@ import argparse
 import logging
 import sys
 
-from zipmvs_ros.core.errors import ConfigError
 
 
 def setup_logging(verbose: bool = False) -> None:
@@ -40,8 +39,3 @@ def fail(message: str) -> int:
     """Log an error for the user and return the exit code 1."""
     logging.getLogger("zipmvs").error("%s", message)
     return 1
-
-
-def check_positive(name: str, value: float) -> None:
-    if not value > 0:
-        raise ConfigError(f"{name} must be positive, got {value}")

@@ -22,20 +22,15 @@ from zipmvs_ros.core.pipeline import DepthEstimator
 from zipmvs_ros.tools import bench
 from zipmvs_ros.tools.cli_common import setup_logging
 from zipmvs_ros.model.checkpoint import load_model
-from zipmvs_ros.core.frame import Frame
 
 LOG = logging.getLogger("zipmvs.gpu_suite")
-
-
-def _frames(hw: tuple[int, int], n: int) -> list[Frame]:
-    return bench.synthetic_frames(hw, n)
 
 
 def planner_check(device: str, budgets: list[float], image_hw: tuple[int, int], views: int, out: Path) -> list[dict]:
     rows = []
     for budget in budgets:
         est = DepthEstimator(load_model(None, device), device=device, max_memory_mb=budget, measure_memory=True)
-        fs = _frames(image_hw, views)
+        fs = bench.synthetic_frames(image_hw, views)
         try:
             res = est.estimate(fs[0], fs[1:], 1.0, 10.0)
             rows.append({"budget_mb": budget, "hw": list(res.hw), "peak_mb": res.peak_mb, "within": bool(res.peak_mb <= budget)})
