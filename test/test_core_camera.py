@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from zipmvs_ros.core.camera import backproject, invert_pose, scale_intrinsics, validate_intrinsics, validate_pose
-from zipmvs_ros.core.errors import InputError
+from zipmvs_ros.errors import InputError
 
 
 def test_scale_intrinsics_maps_pixel_edges_and_centres() -> None:

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from zipmvs_ros.core.depth_range import DepthRangeConfig, DepthRangeEstimator
-from zipmvs_ros.core.errors import ConfigError, InputError
+from zipmvs_ros.errors import ConfigError, InputError
 
 
 def _ramp(lo: float, hi: float, n: int = 1001) -> np.ndarray:

@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from zipmvs_ros.core.errors import ConfigError, InputError
+from zipmvs_ros.errors import ConfigError, InputError
 from zipmvs_ros.core.frame_sync import FrameSync, ImageEvent
 from zipmvs_ros.core.poses import AddResult, pose_from_xyz_quat
 

@@ -6,7 +6,7 @@ import logging
 import numpy as np
 import pytest
 
-from zipmvs_ros.core.errors import ConfigError, InputError
+from zipmvs_ros.errors import ConfigError, InputError
 from zipmvs_ros.core.frame import Frame
 from zipmvs_ros.core.keyframes import (
     KeyframeBuffer,

@@ -4,7 +4,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from zipmvs_ros.core.errors import ConfigError, MemoryBudgetError
+from zipmvs_ros.errors import ConfigError, MemoryBudgetError
 from zipmvs_ros.core.memory import (
     MemoryCoefficients,
     MemoryPlanner,

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from zipmvs_ros.core.camera import scale_intrinsics
-from zipmvs_ros.core.errors import ConfigError, InputError, MemoryBudgetError
+from zipmvs_ros.errors import ConfigError, InputError, MemoryBudgetError
 from zipmvs_ros.core.frame import Frame
 from zipmvs_ros.core.memory import MemoryCoefficients
 from zipmvs_ros.core.pipeline import DepthEstimator

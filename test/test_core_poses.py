@@ -6,7 +6,7 @@ import logging
 import numpy as np
 import pytest
 
-from zipmvs_ros.core.errors import InputError
+from zipmvs_ros.errors import InputError
 from zipmvs_ros.core.poses import (
     AddResult,
     PoseBuffer,

@@ -7,7 +7,7 @@ import cv2
 import numpy as np
 import pytest
 
-from zipmvs_ros.core.errors import ConfigError, InputError
+from zipmvs_ros.errors import ConfigError, InputError
 from zipmvs_ros.core.preview import (
     colorize,
     colormap_lut,

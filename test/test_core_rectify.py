@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from zipmvs_ros.core.camera import scale_intrinsics
-from zipmvs_ros.core.errors import InputError
+from zipmvs_ros.errors import InputError
 from zipmvs_ros.core.rectify import (
     CameraModel,
     Roi,

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from rosbags.interfaces import QosDurability, QosReliability
 
-from zipmvs_ros.core.errors import BagError, InputError
+from zipmvs_ros.errors import BagError, InputError
 from zipmvs_ros.core.frame import Frame
 from zipmvs_ros.data import bags
 

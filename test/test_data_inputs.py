@@ -6,7 +6,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from zipmvs_ros.core.errors import BagError, InputError
+from zipmvs_ros.errors import BagError, InputError
 from zipmvs_ros.core.frame import Frame
 from zipmvs_ros.core.poses import rotmat_to_quat
 from zipmvs_ros.data import bags

@@ -6,7 +6,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from zipmvs_ros.core.errors import InputError
+from zipmvs_ros.errors import InputError
 from zipmvs_ros.core.frame import Frame
 from zipmvs_ros.data.middlebury import (
     DEPTH_RANGES, axis_directions, load_set, project, read_bounding_box, read_par_file, ring_axis,

@@ -6,7 +6,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from zipmvs_ros.core.errors import InputError
+from zipmvs_ros.errors import InputError
 from zipmvs_ros.data.mvsnet_format import (
     DEPTH_FORMS, compute_pairs, load_mvsnet_scene, open_scene, parse_depth_line, read_cam_file, read_depth,
     read_pair_file, read_pfm, write_cam_file, write_mvsnet_scene, write_pfm, write_sample,

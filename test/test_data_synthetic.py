@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from zipmvs_ros.core.camera import backproject
-from zipmvs_ros.core.errors import ConfigError
+from zipmvs_ros.errors import ConfigError
 from zipmvs_ros.core.frame import Frame
 from zipmvs_ros.data.render import (
     Box, Cylinder, HeightField, Material, Quad, Scene, Sphere, ViewLighting, render_view,

@@ -9,7 +9,7 @@ import torch
 from torch.utils.data import DataLoader
 
 from zipmvs_ros.core.camera import scale_intrinsics
-from zipmvs_ros.core.errors import ConfigError, InputError
+from zipmvs_ros.errors import ConfigError, InputError
 from zipmvs_ros.data.mvsnet_format import (
     compute_pairs, load_view, read_cam_file, write_mvsnet_scene, write_sample,
 )

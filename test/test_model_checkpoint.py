@@ -6,7 +6,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from zipmvs_ros.core.errors import CheckpointError
+from zipmvs_ros.errors import CheckpointError
 from zipmvs_ros.model.checkpoint import VERSION, load_model, read_checkpoint, save_checkpoint
 from zipmvs_ros.model.config import ZipMVSConfig
 from zipmvs_ros.model.zipmvs import ZipMVS

@@ -6,7 +6,7 @@ import pytest
 from rclpy.serialization import deserialize_message, serialize_message
 from sensor_msgs.msg import CameraInfo, RegionOfInterest
 
-from zipmvs_ros.core.errors import InputError
+from zipmvs_ros.errors import InputError
 from zipmvs_ros.core.rectify import CameraModel, Roi, Undistorter, UnsupportedDistortionError
 from zipmvs_ros.ros.camera_info import (
     camera_info_to_model,

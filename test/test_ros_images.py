@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from sensor_msgs.msg import Image
 
-from zipmvs_ros.core.errors import InputError
+from zipmvs_ros.errors import InputError
 from zipmvs_ros.ros.conversions import ns_to_stamp, stamp_to_ns
 from zipmvs_ros.ros.images import (
     MalformedImageError,

@@ -13,7 +13,7 @@ import yaml
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
-from zipmvs_ros.core.errors import ConfigError
+from zipmvs_ros.errors import ConfigError
 from zipmvs_ros.ros.params import (DYNAMIC, SPECS, config_from_values, declare_node_parameters, defaults,
                                    descriptor, validate_changes)
 

@@ -7,7 +7,7 @@ from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped, TransformS
 from nav_msgs.msg import Odometry
 from rclpy.serialization import deserialize_message, serialize_message
 
-from zipmvs_ros.core.errors import InputError
+from zipmvs_ros.errors import InputError
 from zipmvs_ros.ros.conversions import ns_to_stamp
 from zipmvs_ros.ros.poses import matrix_to_pose, matrix_to_pose_stamped, pose_msg_to_matrix, pose_to_matrix
 

@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
-from zipmvs_ros.core.errors import InputError
+from zipmvs_ros.errors import InputError
 from zipmvs_ros.core.frame import Frame
 from zipmvs_ros.core.preview import colorize, depth_panel, robust_range
 from zipmvs_ros.data.mvsnet_format import write_mvsnet_scene

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from zipmvs_ros.core.errors import InputError
+from zipmvs_ros.errors import InputError
 
 
 def scale_intrinsics(K: np.ndarray, src_hw: tuple[int, int], dst_hw: tuple[int, int]) -> np.ndarray:

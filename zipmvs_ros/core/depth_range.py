@@ -28,7 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from zipmvs_ros.core.errors import ConfigError, InputError
+from zipmvs_ros.errors import ConfigError, InputError
 
 FIXED = "fixed"
 AUTO = "auto"

@@ -6,7 +6,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from zipmvs_ros.core.camera import validate_intrinsics, validate_pose
-from zipmvs_ros.core.errors import InputError
+from zipmvs_ros.errors import InputError
 
 
 @dataclass

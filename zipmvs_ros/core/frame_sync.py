@@ -27,7 +27,7 @@ from typing import Generic, TypeVar
 
 import numpy as np
 
-from zipmvs_ros.core.errors import ConfigError
+from zipmvs_ros.errors import ConfigError
 from zipmvs_ros.core.poses import AddResult, PoseBuffer
 
 LOG = logging.getLogger(__name__)

@@ -30,7 +30,7 @@ import cv2
 import numpy as np
 
 from zipmvs_ros.core.camera import invert_pose, validate_intrinsics, validate_pose
-from zipmvs_ros.core.errors import ConfigError, InputError
+from zipmvs_ros.errors import ConfigError, InputError
 from zipmvs_ros.core.voxel_map import check_cloud
 
 LOGGER = logging.getLogger(__name__)

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from zipmvs_ros.core.camera import invert_pose
-from zipmvs_ros.core.errors import ConfigError, InputError
+from zipmvs_ros.errors import ConfigError, InputError
 from zipmvs_ros.core.frame import Frame
 from zipmvs_ros.core.poses import rotation_angle_deg
 

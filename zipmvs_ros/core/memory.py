@@ -24,7 +24,7 @@ from typing import Iterable, Sequence
 import numpy as np
 import torch
 
-from zipmvs_ros.core.errors import ConfigError, MemoryBudgetError
+from zipmvs_ros.errors import ConfigError, MemoryBudgetError
 from zipmvs_ros.core.memory_probe import measure_peak
 
 LOG = logging.getLogger(__name__)

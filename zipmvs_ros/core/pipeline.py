@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from zipmvs_ros.core.camera import scale_intrinsics
-from zipmvs_ros.core.errors import ConfigError, InputError, MemoryBudgetError
+from zipmvs_ros.errors import ConfigError, InputError, MemoryBudgetError
 from zipmvs_ros.core.frame import Frame
 from zipmvs_ros.core.memory import MemoryCoefficients, MemoryPlanner, calibrate, calibration_key, load_shipped_coefficients
 from zipmvs_ros.core.memory_probe import measure_peak

@@ -24,7 +24,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from zipmvs_ros.core.camera import validate_pose
-from zipmvs_ros.core.errors import InputError
+from zipmvs_ros.errors import InputError
 
 LOG = logging.getLogger(__name__)
 

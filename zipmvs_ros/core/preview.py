@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 
 from zipmvs_ros.core.atomic_io import atomic_write_bytes
-from zipmvs_ros.core.errors import ConfigError, InputError
+from zipmvs_ros.errors import ConfigError, InputError
 
 _FONT = cv2.FONT_HERSHEY_SIMPLEX
 _BAR_BG = (40, 40, 40)

@@ -27,7 +27,7 @@ import cv2
 import numpy as np
 
 from zipmvs_ros.core.camera import validate_intrinsics
-from zipmvs_ros.core.errors import InputError
+from zipmvs_ros.errors import InputError
 
 LOG = logging.getLogger(__name__)
 

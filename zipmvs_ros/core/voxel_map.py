@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from zipmvs_ros.core.errors import ConfigError, InputError
+from zipmvs_ros.errors import ConfigError, InputError
 
 _BITS = 21
 _OFFSET = 1 << (_BITS - 1)

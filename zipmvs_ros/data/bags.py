@@ -31,7 +31,7 @@ from rosbags.typesys import Stores, get_typestore
 from rosbags.typesys.store import Typestore
 
 from zipmvs_ros.core.camera import validate_intrinsics, validate_pose
-from zipmvs_ros.core.errors import BagError, InputError
+from zipmvs_ros.errors import BagError, InputError
 from zipmvs_ros.core.frame import Frame
 from zipmvs_ros.core.poses import quat_to_rotmat, rotmat_to_quat
 

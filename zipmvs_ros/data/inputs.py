@@ -31,7 +31,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from zipmvs_ros.core.errors import BagError, InputError
+from zipmvs_ros.errors import BagError, InputError
 from zipmvs_ros.core.frame import Frame
 from zipmvs_ros.core.poses import PoseBuffer, quat_to_rotmat
 from zipmvs_ros.core.rectify import CameraModel, Roi, UndistorterCache

@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from zipmvs_ros.core.camera import invert_pose, validate_intrinsics, validate_pose
-from zipmvs_ros.core.errors import InputError
+from zipmvs_ros.errors import InputError
 from zipmvs_ros.core.frame import Frame
 from zipmvs_ros.data.mvsnet_format import read_numbered_lines
 

@@ -45,7 +45,7 @@ from typing import TYPE_CHECKING, Sequence
 import numpy as np
 
 from zipmvs_ros.core.camera import invert_pose, validate_intrinsics, validate_pose
-from zipmvs_ros.core.errors import InputError
+from zipmvs_ros.errors import InputError
 from zipmvs_ros.core.frame import Frame
 
 if TYPE_CHECKING:

@@ -20,7 +20,7 @@ from typing import BinaryIO
 import numpy as np
 
 from zipmvs_ros.core.atomic_io import atomic_write_bytes
-from zipmvs_ros.core.errors import InputError
+from zipmvs_ros.errors import InputError
 
 LOGGER = logging.getLogger(__name__)
 

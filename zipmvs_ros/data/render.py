@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from zipmvs_ros.core.errors import InputError
+from zipmvs_ros.errors import InputError
 from zipmvs_ros.data.textures import Texture
 
 NEAR = 1e-3  #: minimum accepted hit depth (scene units)

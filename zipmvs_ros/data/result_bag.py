@@ -35,7 +35,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from zipmvs_ros.core.camera import validate_pose
-from zipmvs_ros.core.errors import BagError, InputError
+from zipmvs_ros.errors import BagError, InputError
 from zipmvs_ros.core.frame import Frame
 from zipmvs_ros.core.poses import rotmat_to_quat
 from zipmvs_ros.data.bags import BagWriter, make_header

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from zipmvs_ros.core.errors import ConfigError
+from zipmvs_ros.errors import ConfigError
 from zipmvs_ros.core.frame import Frame
 from zipmvs_ros.data.render import Scene, ViewLighting, render_view
 from zipmvs_ros.data.scenes import (

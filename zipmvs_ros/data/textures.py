@@ -12,7 +12,7 @@ from typing import Protocol
 
 import numpy as np
 
-from zipmvs_ros.core.errors import ConfigError
+from zipmvs_ros.errors import ConfigError
 
 #: skimage.data images that ship inside scikit-image (no download) and make useful textures.
 PHOTO_NAMES: tuple[str, ...] = (

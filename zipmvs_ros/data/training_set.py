@@ -20,7 +20,7 @@ import torch
 from torch.utils.data import Dataset
 
 from zipmvs_ros.core.camera import scale_intrinsics
-from zipmvs_ros.core.errors import ConfigError, InputError
+from zipmvs_ros.errors import ConfigError, InputError
 from zipmvs_ros.core.frame import Frame
 from zipmvs_ros.data.mvsnet_format import MVSNetScene, load_view, open_scene, resize_nearest
 from zipmvs_ros.data.synthetic import FAMILIES, make_sample

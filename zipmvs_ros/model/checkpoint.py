@@ -14,7 +14,7 @@ from typing import Any
 
 import torch
 
-from zipmvs_ros.core.errors import CheckpointError, ConfigError
+from zipmvs_ros.errors import CheckpointError, ConfigError
 from zipmvs_ros.model.config import ZipMVSConfig
 from zipmvs_ros.model.zipmvs import ZipMVS
 

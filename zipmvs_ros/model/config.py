@@ -8,7 +8,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, fields
 from typing import Any
 
-from zipmvs_ros.core.errors import ConfigError
+from zipmvs_ros.errors import ConfigError
 
 GROUP_REDUCTIONS = ("mean", "keep")
 SOURCE_FEATURE_MODES = ("cache", "offload", "recompute")

@@ -5,7 +5,7 @@ import contextlib
 
 import torch
 
-from zipmvs_ros.core.errors import ConfigError
+from zipmvs_ros.errors import ConfigError
 from zipmvs_ros.model.zipmvs import ZipMVS, ZipMVSOutput
 
 DTYPES = {"fp32": torch.float32, "fp16": torch.float16, "bf16": torch.bfloat16}

@@ -13,7 +13,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from zipmvs_ros.core.errors import InputError
+from zipmvs_ros.errors import InputError
 from zipmvs_ros.model.config import ZipMVSConfig
 from zipmvs_ros.model.cost_volume import (
     ViewWeightNet,

@@ -7,7 +7,7 @@ import numpy as np
 from sensor_msgs.msg import CameraInfo, RegionOfInterest
 
 from zipmvs_ros.core.camera import scale_intrinsics, validate_intrinsics
-from zipmvs_ros.core.errors import InputError
+from zipmvs_ros.errors import InputError
 from zipmvs_ros.core.rectify import PLUMB_BOB, CameraModel, Roi
 from zipmvs_ros.ros.conversions import make_header
 

@@ -12,7 +12,7 @@ from __future__ import annotations
 from builtin_interfaces.msg import Time
 from std_msgs.msg import Header
 
-from zipmvs_ros.core.errors import InputError
+from zipmvs_ros.errors import InputError
 
 NS_PER_S = 1_000_000_000
 

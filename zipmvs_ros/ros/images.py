@@ -27,7 +27,7 @@ import cv2
 import numpy as np
 from sensor_msgs.msg import Image
 
-from zipmvs_ros.core.errors import InputError
+from zipmvs_ros.errors import InputError
 from zipmvs_ros.ros.conversions import make_header
 
 # canonical name -> (numpy base type, channels)

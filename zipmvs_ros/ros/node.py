@@ -37,7 +37,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 
 from zipmvs_ros.core.depth_range import DepthRangeEstimator
-from zipmvs_ros.core.errors import InputError, ZipMVSError
+from zipmvs_ros.errors import InputError, ZipMVSError
 from zipmvs_ros.core.frame import Frame
 from zipmvs_ros.core.frame_sync import FrameSync, ImageEvent
 from zipmvs_ros.core.fusion import DepthView, fuse_view
@@ -455,7 +455,7 @@ def main(argv: list[str] | None = None) -> int:
     import rclpy
     from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 
-    from zipmvs_ros.core.errors import ConfigError
+    from zipmvs_ros.errors import ConfigError
 
     logging.basicConfig(level=logging.INFO, format="[%(levelname)s] [%(name)s]: %(message)s", stream=sys.stderr)
     args = sys.argv if argv is None else ["zipmvs_node", *argv]

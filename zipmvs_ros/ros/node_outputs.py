@@ -19,7 +19,7 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from std_msgs.msg import Header
 
 from zipmvs_ros.core.camera import backproject, validate_intrinsics, validate_pose
-from zipmvs_ros.core.errors import ConfigError, InputError
+from zipmvs_ros.errors import ConfigError, InputError
 
 
 def depth_points(depth_hw: np.ndarray, confidence_hw: np.ndarray, K: np.ndarray, world_T_cam: np.ndarray,

@@ -22,7 +22,7 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 
 from zipmvs_ros.core.depth_range import DepthRangeConfig
-from zipmvs_ros.core.errors import ConfigError, InputError
+from zipmvs_ros.errors import ConfigError, InputError
 from zipmvs_ros.core.fusion import FusionConfig
 from zipmvs_ros.core.poses import extrinsic_from_params
 

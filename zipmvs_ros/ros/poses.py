@@ -12,7 +12,7 @@ import numpy as np
 from geometry_msgs.msg import Point, Pose, PoseStamped, PoseWithCovarianceStamped, Quaternion
 from nav_msgs.msg import Odometry
 
-from zipmvs_ros.core.errors import InputError
+from zipmvs_ros.errors import InputError
 from zipmvs_ros.core.poses import pose_from_xyz_quat, pose_to_xyz_quat
 from zipmvs_ros.ros.conversions import make_header, stamp_to_ns
 

@@ -30,7 +30,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from rosbags.interfaces import Qos, QosDurability, QosHistory, QosReliability
 from rosgraph_msgs.msg import Clock
 
-from zipmvs_ros.core.errors import ZipMVSError
+from zipmvs_ros.errors import ZipMVSError
 from zipmvs_ros.data.bags import BagInfo, iter_bag, read_bag_info
 
 CLOCK_TOPIC = "/clock"

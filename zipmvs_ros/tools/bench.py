@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from zipmvs_ros.core.errors import ZipMVSError
+from zipmvs_ros.errors import ZipMVSError
 from zipmvs_ros.core.frame import Frame
 from zipmvs_ros.core.memory import (
     MemoryCoefficients,

@@ -95,7 +95,7 @@ def _child_env() -> dict[str, str]:
 
 def depth_range_overrides(bag: Path, margin: float) -> list[str]:
     """``-p depth.min/max`` from the bag's recorded depth range widened by ``margin`` ([] if absent)."""
-    from zipmvs_ros.core.errors import BagError
+    from zipmvs_ros.errors import BagError
     from zipmvs_ros.data.bags import read_sequence_info
 
     try:

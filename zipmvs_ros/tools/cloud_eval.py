@@ -40,7 +40,7 @@ import cv2
 import numpy as np
 
 from zipmvs_ros.core.camera import backproject, invert_pose
-from zipmvs_ros.core.errors import ConfigError, InputError, ZipMVSError
+from zipmvs_ros.errors import ConfigError, InputError, ZipMVSError
 from zipmvs_ros.core.frame import Frame
 from zipmvs_ros.core.fusion import voxel_downsample
 

@@ -15,7 +15,7 @@ import sys
 from pathlib import Path
 
 import zipmvs_ros
-from zipmvs_ros.core.errors import ZipMVSError
+from zipmvs_ros.errors import ZipMVSError
 from zipmvs_ros.tools import reconstruct
 
 LOG = logging.getLogger("zipmvs.demo")

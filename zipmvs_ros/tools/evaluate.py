@@ -34,7 +34,7 @@ from typing import Any, Iterator, Sequence
 
 import numpy as np
 
-from zipmvs_ros.core.errors import ConfigError, InputError, ZipMVSError
+from zipmvs_ros.errors import ConfigError, InputError, ZipMVSError
 from zipmvs_ros.core.frame import Frame
 from zipmvs_ros.core.preview import compose_preview, depth_panel, map_panel, robust_range, save_png
 from zipmvs_ros.data.mvsnet_format import load_view, open_scene, resize_nearest

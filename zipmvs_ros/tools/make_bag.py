@@ -23,7 +23,7 @@ import logging
 import sys
 from pathlib import Path
 
-from zipmvs_ros.core.errors import ZipMVSError
+from zipmvs_ros.errors import ZipMVSError
 
 LOG = logging.getLogger(__name__)
 

@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from zipmvs_ros.core.camera import backproject
-from zipmvs_ros.core.errors import InputError, ZipMVSError
+from zipmvs_ros.errors import InputError, ZipMVSError
 from zipmvs_ros.core.frame import Frame
 from zipmvs_ros.core.keyframes import pair_scores
 from zipmvs_ros.core.preview import compose_preview, depth_panel, map_panel, save_png

@@ -28,7 +28,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from zipmvs_ros.core.errors import InputError, ZipMVSError
+from zipmvs_ros.errors import InputError, ZipMVSError
 from zipmvs_ros.tools.cli_common import setup_logging
 
 LOG = logging.getLogger("zipmvs.reconstruct")
@@ -178,7 +178,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 
 def _run(args: argparse.Namespace) -> dict[str, Any]:
     from zipmvs_ros.core.fusion import FusionConfig
-    from zipmvs_ros.core.offline import (OfflineConfig, ResultDir, estimate_views, fuse_views, rank_sources,
+    from zipmvs_ros.offline import (OfflineConfig, ResultDir, estimate_views, fuse_views, rank_sources,
                                          select_references, summary_dict, write_cloud, write_summary,
                                          write_view_files)
     from zipmvs_ros.core.pipeline import DepthEstimator

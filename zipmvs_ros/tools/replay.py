@@ -14,7 +14,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from zipmvs_ros.core.errors import ZipMVSError
+from zipmvs_ros.errors import ZipMVSError
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -11,7 +11,7 @@ from pathlib import Path
 
 from torch.utils.data import ConcatDataset, Dataset
 
-from zipmvs_ros.core.errors import ZipMVSError
+from zipmvs_ros.errors import ZipMVSError
 from zipmvs_ros.data.synthetic import training_seeds
 from zipmvs_ros.data.training_set import MVSNetDataset, SyntheticMVSDataset
 from zipmvs_ros.model.checkpoint import load_model, save_checkpoint

@@ -13,7 +13,7 @@ from typing import Any
 import torch
 from torch.utils.data import Dataset
 
-from zipmvs_ros.core.errors import ConfigError
+from zipmvs_ros.errors import ConfigError
 
 #: How many following indices are tried when a scene cannot be rendered (e.g. a synthetic seed
 #: whose reference view sees too little surface).

@@ -14,7 +14,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset
 
-from zipmvs_ros.core.errors import CheckpointError, ConfigError
+from zipmvs_ros.errors import CheckpointError, ConfigError
 from zipmvs_ros.model.checkpoint import read_checkpoint, save_checkpoint
 from zipmvs_ros.model.config import ZipMVSConfig
 from zipmvs_ros.model.zipmvs import ZipMVS

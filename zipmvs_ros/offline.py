@@ -39,7 +39,7 @@ import cv2
 import numpy as np
 
 from zipmvs_ros.core.camera import backproject
-from zipmvs_ros.core.errors import ConfigError, InputError
+from zipmvs_ros.errors import ConfigError, InputError
 from zipmvs_ros.core.frame import Frame
 from zipmvs_ros.core.fusion import DepthView, FusionConfig, FusionResult, fuse_depth_maps, voxel_downsample
 from zipmvs_ros.core.keyframes import pair_scores

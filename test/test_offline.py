@@ -1,4 +1,4 @@
-"""Tests of zipmvs_ros.core.offline with a stub estimator that returns analytic plane depth.
+"""Tests of zipmvs_ros.offline with a stub estimator that returns analytic plane depth.
 
 Five cameras look at the world plane n . X = c; the stub "network" returns the exact depth
 (optionally with an injected outlier block), so fusion results can be checked analytically.
@@ -16,10 +16,10 @@ import pytest
 from plyfile import PlyData
 
 from zipmvs_ros.core.camera import scale_intrinsics
-from zipmvs_ros.core.errors import ConfigError, InputError
+from zipmvs_ros.errors import ConfigError, InputError
 from zipmvs_ros.core.frame import Frame
 from zipmvs_ros.core.fusion import FusionConfig
-from zipmvs_ros.core.offline import (
+from zipmvs_ros.offline import (
     OfflineConfig,
     ResultDir,
     bright_mask,
