@@ -18,6 +18,7 @@
       max_wait_s: 1.0         # then they are dropped (wall time)
     image:
       mono16_max: 65535       # mono16 value shown as white (4095 for a 12-bit sensor)
+      transport: "raw"        # or "compressed": CompressedImage (jpeg/png) on <image>/compressed
     input_qos:
       reliability: "best_effort"  # best_effort matches reliable and best-effort publishers
       depth: 5
@@ -34,14 +35,23 @@
       min_sources: 1      # keyframes with fewer usable sources give no depth
       min_score: 0.001    # MVSNet view score threshold
     depth:
-      mode: "fixed"       # fixed: [min, max]; auto: estimated from the last maps inside [min, max]
-      min: 0.3            # metres
-      max: 20.0
-      margin: 0.2
+      # auto: each inference's range is triangulated from ORB features of the keyframe and its
+      # sources with the poses (no network involved); without enough points, the range of the last
+      # depth maps; before any, [min, max]. fixed: always [min, max]. maps: from the last maps only.
+      mode: "auto"
+      min: 0.1            # metres: the envelope (auto / maps) or the range (fixed)
+      max: 1000.0
+      margin: 0.2             # widening of the range from the last maps
       history: 3
       low_percentile: 2.0
       high_percentile: 98.0
       min_confidence: 0.3
+      saturation_fraction: 0.1  # share of confident pixels at a bound that counts as saturated
+      features:
+        max_features: 1000
+        min_points: 15
+        min_parallax_deg: 0.5
+        margin: 0.5
     model:
       weights: ""         # empty: the shipped weights (zipmvs_ros/weights/)
       device: "cpu"       # cuda, cuda:1, ...
@@ -66,4 +76,5 @@
       publish_every: 1
     diagnostics:
       period_s: 1.0
+      silence_s: 5.0       # no depth this long while inputs arrive: warn with the reason
     log_throttle_s: 5.0

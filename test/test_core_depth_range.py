@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from zipmvs_ros.core.depth_range import DepthRangeConfig, DepthRangeEstimator
+from zipmvs_ros.core.range_from_features import FeatureRange
 from zipmvs_ros.errors import ConfigError, InputError
 
 
@@ -15,17 +16,17 @@ def _ramp(lo: float, hi: float, n: int = 1001) -> np.ndarray:
 
 def test_fixed_mode_ignores_depth_maps() -> None:
     est = DepthRangeEstimator(DepthRangeConfig(mode="fixed", depth_min=1.0, depth_max=20.0))
-    assert est.update(_ramp(4.0, 6.0))
+    assert est.update(_ramp(4.0, 6.0)).updated
     assert est.current() == (1.0, 20.0)
     assert est.scene_depth == pytest.approx(5.0)
 
 
 def test_auto_starts_from_parameters_then_uses_percentiles_with_margin() -> None:
-    cfg = DepthRangeConfig(mode="auto", depth_min=1.0, depth_max=100.0, margin=0.2,
+    cfg = DepthRangeConfig(mode="maps", depth_min=1.0, depth_max=100.0, margin=0.2,
                            low_percentile=10.0, high_percentile=90.0, min_valid_pixels=10)
     est = DepthRangeEstimator(cfg)
     assert est.current() == (1.0, 100.0)
-    assert est.update(_ramp(10.0, 20.0))
+    assert est.update(_ramp(10.0, 20.0)).updated
     lo, hi = est.current()
     # 10th / 90th percentile of an even ramp over [10, 20] are 11 and 19.
     assert lo == pytest.approx(11.0 * 0.8)
@@ -34,7 +35,7 @@ def test_auto_starts_from_parameters_then_uses_percentiles_with_margin() -> None
 
 
 def test_history_spans_the_last_maps_and_forgets_older_ones() -> None:
-    cfg = DepthRangeConfig(mode="auto", depth_min=1.0, depth_max=100.0, margin=0.0,
+    cfg = DepthRangeConfig(mode="maps", depth_min=1.0, depth_max=100.0, margin=0.0,
                            low_percentile=0.0, high_percentile=100.0, history=2, min_valid_pixels=1)
     est = DepthRangeEstimator(cfg)
     est.update(_ramp(10.0, 20.0))
@@ -47,7 +48,7 @@ def test_history_spans_the_last_maps_and_forgets_older_ones() -> None:
 
 
 def test_envelope_clamps_and_saturated_maps_grow_the_range_by_the_margin() -> None:
-    cfg = DepthRangeConfig(mode="auto", depth_min=5.0, depth_max=50.0, margin=0.25,
+    cfg = DepthRangeConfig(mode="maps", depth_min=5.0, depth_max=50.0, margin=0.25,
                            low_percentile=0.0, high_percentile=100.0, history=1, min_valid_pixels=1)
     est = DepthRangeEstimator(cfg)
     est.update(_ramp(4.0, 60.0))
@@ -61,20 +62,20 @@ def test_envelope_clamps_and_saturated_maps_grow_the_range_by_the_margin() -> No
 
 
 def test_invalid_and_unconfident_pixels_do_not_count() -> None:
-    cfg = DepthRangeConfig(mode="auto", depth_min=1.0, depth_max=100.0, margin=0.0, low_percentile=0.0,
+    cfg = DepthRangeConfig(mode="maps", depth_min=1.0, depth_max=100.0, margin=0.0, low_percentile=0.0,
                            high_percentile=100.0, min_valid_pixels=3, min_confidence=0.5)
     est = DepthRangeEstimator(cfg)
     depth = np.array([[np.nan, np.inf, -1.0, 0.0, 90.0, 10.0, 20.0, 30.0]])
     conf = np.array([[1.0, 1.0, 1.0, 1.0, 0.2, 0.9, 0.9, np.nan]])
-    assert not est.update(depth, conf)  # only 10 and 20 are valid and confident: below 3 pixels
+    assert not est.update(depth, conf).updated  # only 10 and 20 are valid and confident: below 3 pixels
     assert est.current() == (1.0, 100.0)
     conf[0, 7] = 0.9
-    assert est.update(depth, conf)
+    assert est.update(depth, conf).updated
     assert est.current() == pytest.approx((10.0, 30.0))
 
 
 def test_narrow_range_is_widened_to_min_ratio() -> None:
-    cfg = DepthRangeConfig(mode="auto", depth_min=1.0, depth_max=100.0, margin=0.0, low_percentile=0.0,
+    cfg = DepthRangeConfig(mode="maps", depth_min=1.0, depth_max=100.0, margin=0.0, low_percentile=0.0,
                            high_percentile=100.0, min_valid_pixels=1, min_ratio=1.44, history=1)
     est = DepthRangeEstimator(cfg)
     est.update(np.full((4, 4), 10.0))
@@ -89,6 +90,7 @@ def test_narrow_range_is_widened_to_min_ratio() -> None:
     {"depth_max": float("inf")}, {"margin": 1.0}, {"margin": -0.1}, {"low_percentile": 50.0},
     {"high_percentile": 50.0}, {"history": 0}, {"min_confidence": 1.0}, {"min_valid_pixels": 0},
     {"min_ratio": 1.0}, {"depth_min": 1.0, "depth_max": 1.1, "min_ratio": 1.2},
+    {"saturation_band": 0.0}, {"saturation_fraction": 1.0}, {"collapse_fraction": -0.1},
 ])
 def test_bad_config_is_rejected(kwargs: dict) -> None:
     with pytest.raises(ConfigError):
@@ -96,8 +98,64 @@ def test_bad_config_is_rejected(kwargs: dict) -> None:
 
 
 def test_bad_maps_are_rejected() -> None:
-    est = DepthRangeEstimator(DepthRangeConfig(mode="auto"))
+    est = DepthRangeEstimator(DepthRangeConfig(mode="maps"))
     with pytest.raises(InputError):
         est.update(np.ones(5))
     with pytest.raises(InputError):
         est.update(np.ones((2, 2)), np.ones((3, 3)))
+
+
+def _features(lo: float, hi: float, median: float | None = None) -> FeatureRange:
+    return FeatureRange(lo, hi, median if median is not None else (lo * hi) ** 0.5, 100)
+
+
+def test_auto_takes_the_triangulated_range_and_falls_back_to_the_maps_then_the_envelope() -> None:
+    cfg = DepthRangeConfig(mode="auto", depth_min=0.1, depth_max=1000.0, margin=0.0, low_percentile=0.0,
+                           high_percentile=100.0, min_valid_pixels=1)
+    est = DepthRangeEstimator(cfg)
+    assert est.current() == (0.1, 1000.0)
+    assert est.current(_features(70.0, 180.0)) == pytest.approx((70.0, 180.0))
+    est.update(_ramp(80.0, 150.0), used_range=(70.0, 180.0))
+    assert est.current() == pytest.approx((80.0, 150.0))  # no features this time: the last map's range
+    assert est.current(_features(60.0, 200.0)) == pytest.approx((60.0, 200.0))  # features win over maps
+    # A triangulated range outside the envelope is clamped into it, keeping the minimum ratio.
+    assert est.current(_features(2000.0, 3000.0)) == pytest.approx((1000.0 / 1.2, 1000.0))
+    # "maps" mode ignores features.
+    maps = DepthRangeEstimator(DepthRangeConfig(mode="maps", depth_min=0.1, depth_max=1000.0))
+    assert maps.current(_features(70.0, 180.0)) == (0.1, 1000.0)
+
+
+def test_saturated_bound_is_pushed_out_and_relaxes_after_good_maps() -> None:
+    cfg = DepthRangeConfig(mode="auto", depth_min=0.1, depth_max=1000.0, margin=0.25, min_valid_pixels=1)
+    est = DepthRangeEstimator(cfg)
+    feats = _features(10.0, 20.0)
+    # Half the confident pixels sit at the far bound: the scene goes beyond 20.
+    depth = np.concatenate([_ramp(11.0, 15.0, 500), np.full((1, 500), 20.0)], axis=1)
+    check = est.update(depth, np.ones_like(depth), used_range=est.current(feats))
+    assert check.saturated_far and not check.saturated_near and check.far_fraction == pytest.approx(0.5)
+    lo, hi = est.current(feats)
+    assert lo == pytest.approx(10.0) and hi == pytest.approx(20.0 * 1.5)
+    est.update(depth * 1.5, np.ones_like(depth), used_range=(lo, hi))  # saturates again: pushed further
+    assert est.current(feats)[1] == pytest.approx(20.0 * 1.5**2)
+    check = est.update(_ramp(11.0, 18.0), used_range=(10.0, 45.0))
+    assert not check.saturated
+    assert est.current(feats)[1] == pytest.approx(20.0 * 1.5)  # the push decays by its square root
+    # Fixed mode reports saturation but never moves.
+    fixed = DepthRangeEstimator(DepthRangeConfig(mode="fixed", depth_min=0.3, depth_max=20.0))
+    assert fixed.update(np.full((4, 4), 20.0), used_range=(0.3, 20.0)).saturated_far
+    assert fixed.current() == (0.3, 20.0)
+
+
+def test_collapsed_confidence_drops_the_history_and_widens_both_bounds() -> None:
+    cfg = DepthRangeConfig(mode="auto", depth_min=0.1, depth_max=1000.0, margin=0.25, low_percentile=0.0,
+                           high_percentile=100.0, min_valid_pixels=1, min_confidence=0.5)
+    est = DepthRangeEstimator(cfg)
+    est.update(_ramp(10.0, 20.0))
+    depth = _ramp(10.0, 20.0)
+    conf = np.zeros_like(depth)
+    conf[0, :5] = 0.9  # 0.5 % confident: collapsed
+    check = est.update(depth, conf, used_range=(7.5, 25.0))
+    assert check.collapsed and not check.updated
+    assert est.current() == (0.1, 1000.0)  # the history is gone and no features: the envelope
+    lo, hi = est.current(_features(10.0, 20.0))
+    assert lo == pytest.approx(10.0 / 1.5) and hi == pytest.approx(30.0)

@@ -44,7 +44,7 @@ def test_defaults_are_valid() -> None:
     np.testing.assert_array_equal(cfg.body_T_cam, np.eye(4))
     assert cfg.inference_hw is None and cfg.max_dim is None and cfg.weights is None
     assert cfg.pose_tolerance_ns == 500_000_000
-    assert cfg.depth_range.mode == "fixed" and cfg.depth_range.depth_min == 0.3
+    assert cfg.depth_range.mode == "auto" and cfg.depth_range.depth_min == 0.1 and cfg.image_transport == "raw"
 
 
 def test_shipped_yaml_lists_every_parameter_with_its_default() -> None:
@@ -108,10 +108,10 @@ def test_descriptors_carry_ranges_choices_and_read_only() -> None:
 
 def test_declare_on_a_node_with_overrides(ctx: rclpy.Context) -> None:
     node = Node("params_probe", context=ctx, parameter_overrides=[
-        Parameter("depth.mode", value="auto"), Parameter("model.inference_hw", value=[64, 80])])
+        Parameter("depth.mode", value="fixed"), Parameter("model.inference_hw", value=[64, 80])])
     try:
         cfg = declare_node_parameters(node)
-        assert cfg.depth_range.mode == "auto" and cfg.inference_hw == (64, 80)
+        assert cfg.depth_range.mode == "fixed" and cfg.inference_hw == (64, 80)
         desc = node.describe_parameter("depth.max")
         assert desc.read_only and "largest depth" in desc.description
     finally:
@@ -144,7 +144,7 @@ def test_run_time_changes_are_validated(ctx: rclpy.Context) -> None:
         assert not bad.successful and "points.min_confidence" in bad.reason
         frozen = node.set_parameters([Parameter("depth.max", value=50.0)])[0]
         assert not frozen.successful and "read-only" in frozen.reason
-        assert node.get_parameter("depth.max").value == 20.0
+        assert node.get_parameter("depth.max").value == 1000.0
     finally:
         node.destroy_node()
 

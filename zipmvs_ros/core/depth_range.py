@@ -1,9 +1,15 @@
-"""Depth search range for each inference: fixed from parameters, or estimated from past depth maps.
+"""Depth search range for each inference: fixed, triangulated from features, or from past depth maps.
 
-Two modes:
+Three modes:
 
 * ``"fixed"``: every inference searches ``[depth_min, depth_max]`` from the parameters.
-* ``"auto"``: ``[depth_min, depth_max]`` is the outer envelope and the starting range; after each
+* ``"auto"`` (the node's default): the range of each inference comes from features of the
+  reference keyframe triangulated with its sources and the known poses
+  (:mod:`zipmvs_ros.core.range_from_features`, passed to :meth:`DepthRangeEstimator.current`);
+  it does not depend on the network. Without a triangulated range (textureless images, no
+  baseline) the range of the last maps is used as in ``"maps"``, and before any map the envelope
+  ``[depth_min, depth_max]``. Maps whose confidence collapsed are not used to narrow the range.
+* ``"maps"``: ``[depth_min, depth_max]`` is the outer envelope and the starting range; after each
   depth map, the ``low_percentile`` / ``high_percentile`` of its valid, confident depths
   (``confidence > min_confidence``, at least ``min_valid_pixels`` of them) are stored in a history of
   the last ``history`` maps. The range used next is
@@ -12,10 +18,15 @@ Two modes:
       d_max = min(envelope_max, max(highs) * (1 + margin))
 
   so a scene that moves closer or further than the last maps saw is still covered by the margin.
-  When the true scene is beyond the current range, the network's depths pile up at the range's end;
-  that end then moves out by the margin at every new map until the scene is covered again (it never
-  leaves the envelope). Maps with too few valid pixels leave the history unchanged. A range
-  narrower than ``min_ratio`` (``d_max / d_min``) is widened around its geometric centre.
+
+Saturation and collapse (``"auto"`` and ``"maps"``): :meth:`DepthRangeEstimator.update` checks each
+map against the range it was estimated with. When more than ``saturation_fraction`` of its
+confident pixels lie within ``saturation_band`` (relative) of a bound, the scene probably extends
+beyond it: that bound is pushed out by ``1 + 2 * margin`` for the following inferences (again at
+every saturated map, never beyond the envelope; the push decays back by its square root at every
+map that does not saturate). When fewer than ``collapse_fraction`` of the valid pixels are
+confident, the map history is dropped and both bounds are pushed out. A range narrower than
+``min_ratio`` (``d_max / d_min``) is widened around its geometric centre.
 
 The median of the last map's valid depths is also kept (:attr:`DepthRangeEstimator.scene_depth`):
 the keyframe buffer uses it to measure translation relative to the scene.
@@ -28,11 +39,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from zipmvs_ros.core.range_from_features import FeatureRange
 from zipmvs_ros.errors import ConfigError, InputError
 
 FIXED = "fixed"
 AUTO = "auto"
-MODES = (FIXED, AUTO)
+MAPS = "maps"
+MODES = (FIXED, AUTO, MAPS)
 
 
 @dataclass(frozen=True)
@@ -40,8 +53,8 @@ class DepthRangeConfig:
     """Settings of :class:`DepthRangeEstimator` (see the module docstring).
 
     Attributes:
-        mode: "fixed" or "auto".
-        depth_min: fixed range start, and the envelope's start in auto mode (> 0, scene units).
+        mode: "fixed", "auto" or "maps".
+        depth_min: fixed range start, and the envelope's start otherwise (> 0, scene units).
         depth_max: fixed range end / envelope end (> depth_min).
         margin: relative widening of the estimated range, in [0, 1).
         low_percentile: lower percentile of a map's valid depths, in [0, 50).
@@ -50,6 +63,9 @@ class DepthRangeConfig:
         min_confidence: only pixels with a confidence above this count, in [0, 1).
         min_valid_pixels: a map needs at least this many counted pixels to update the range (>= 1).
         min_ratio: smallest ``d_max / d_min`` of an estimated range (> 1).
+        saturation_band: relative distance to a bound that counts as "at the bound", in (0, 0.5).
+        saturation_fraction: share of confident pixels at a bound that saturates it, in (0, 1).
+        collapse_fraction: below this share of confident valid pixels a map has collapsed, in [0, 1).
     """
 
     mode: str = FIXED
@@ -62,6 +78,9 @@ class DepthRangeConfig:
     min_confidence: float = 0.3
     min_valid_pixels: int = 100
     min_ratio: float = 1.2
+    saturation_band: float = 0.02
+    saturation_fraction: float = 0.1
+    collapse_fraction: float = 0.02
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -85,11 +104,50 @@ class DepthRangeConfig:
             raise ConfigError(f"min_valid_pixels must be >= 1, got {self.min_valid_pixels}")
         if not (math.isfinite(self.min_ratio) and self.min_ratio > 1.0):
             raise ConfigError(f"min_ratio must be > 1, got {self.min_ratio}")
+        if not 0.0 < self.saturation_band < 0.5:
+            raise ConfigError(f"saturation_band must be in (0, 0.5), got {self.saturation_band}")
+        if not 0.0 < self.saturation_fraction < 1.0:
+            raise ConfigError(f"saturation_fraction must be in (0, 1), got {self.saturation_fraction}")
+        if not 0.0 <= self.collapse_fraction < 1.0:
+            raise ConfigError(f"collapse_fraction must be in [0, 1), got {self.collapse_fraction}")
         if self.min_ratio > self.depth_max / self.depth_min:
             raise ConfigError(
                 f"min_ratio {self.min_ratio} is wider than the envelope depth_max / depth_min = "
                 f"{self.depth_max / self.depth_min:.3g}"
             )
+
+
+@dataclass(frozen=True)
+class MapCheck:
+    """What :meth:`DepthRangeEstimator.update` found in one depth map.
+
+    Attributes:
+        updated: the map had enough confident pixels and entered the history.
+        confident_fraction: share of the valid pixels that are confident (NaN: no valid pixel).
+        near_fraction, far_fraction: share of the confident pixels at the near / far bound of the
+            range the map was estimated with (NaN when that range was not given or no pixel counts).
+        collapsed: ``confident_fraction`` is below ``collapse_fraction``.
+    """
+
+    updated: bool
+    confident_fraction: float
+    near_fraction: float
+    far_fraction: float
+    collapsed: bool
+    saturation_fraction: float
+
+    @property
+    def saturated_near(self) -> bool:
+        return bool(self.near_fraction > self.saturation_fraction)
+
+    @property
+    def saturated_far(self) -> bool:
+        return bool(self.far_fraction > self.saturation_fraction)
+
+    @property
+    def saturated(self) -> bool:
+        """Confident depth piles up at one bound of the range (the scene reaches beyond it)."""
+        return self.saturated_near or self.saturated_far
 
 
 class DepthRangeEstimator:
@@ -100,6 +158,8 @@ class DepthRangeEstimator:
         self._lows: deque[float] = deque(maxlen=config.history)
         self._highs: deque[float] = deque(maxlen=config.history)
         self._scene_depth: float | None = None
+        self._push_near = 1.0
+        self._push_far = 1.0
         self.updates = 0
 
     @property
@@ -112,18 +172,29 @@ class DepthRangeEstimator:
         self._lows.clear()
         self._highs.clear()
         self._scene_depth = None
+        self._push_near = self._push_far = 1.0
 
-    def current(self) -> tuple[float, float]:
-        """(d_min, d_max) for the next inference."""
+    def current(self, features: FeatureRange | None = None) -> tuple[float, float]:
+        """(d_min, d_max) for the next inference.
+
+        Args:
+            features: the range triangulated for this inference's reference (used in "auto" mode).
+        """
         cfg = self.config
-        if cfg.mode == FIXED or not self._lows:
+        if cfg.mode == FIXED:
             return cfg.depth_min, cfg.depth_max
-        lo = max(cfg.depth_min, min(self._lows) * (1.0 - cfg.margin))
-        hi = min(cfg.depth_max, max(self._highs) * (1.0 + cfg.margin))
+        if cfg.mode == AUTO and features is not None:
+            lo, hi = features.depth_min, features.depth_max
+        elif self._lows:
+            lo = min(self._lows) * (1.0 - cfg.margin)
+            hi = max(self._highs) * (1.0 + cfg.margin)
+        else:
+            return cfg.depth_min, cfg.depth_max
+        lo = max(cfg.depth_min, lo / self._push_near)
+        hi = min(cfg.depth_max, hi * self._push_far)
         if hi < lo * cfg.min_ratio:
             lo, hi = self._widen(lo, hi)
         return float(lo), float(hi)
-
     def _widen(self, lo: float, hi: float) -> tuple[float, float]:
         """Widen [lo, hi] to ratio min_ratio around its geometric centre, shifted into the envelope."""
         cfg = self.config
@@ -136,15 +207,17 @@ class DepthRangeEstimator:
             lo, hi = cfg.depth_max / cfg.min_ratio, cfg.depth_max
         return lo, hi
 
-    def update(self, depth_hw: np.ndarray, confidence_hw: np.ndarray | None = None) -> bool:
+    def update(self, depth_hw: np.ndarray, confidence_hw: np.ndarray | None = None,
+               used_range: tuple[float, float] | None = None) -> MapCheck:
         """Take a new depth map into account.
 
         Args:
             depth_hw: (H, W) z-depth; NaN, Inf and values <= 0 are invalid.
             confidence_hw: (H, W) in [0, 1] or None (every valid pixel counts).
+            used_range: the (d_min, d_max) the map was estimated with, for the saturation check.
 
         Returns:
-            True when the map had enough valid pixels and updated the estimate.
+            :class:`MapCheck`; ``updated`` when the map had enough valid pixels for the history.
         """
         depth = np.asarray(depth_hw, dtype=np.float64)
         if depth.ndim != 2:
@@ -154,13 +227,43 @@ class DepthRangeEstimator:
             conf = np.asarray(confidence_hw, dtype=np.float64)
             if conf.shape != depth.shape:
                 raise InputError(f"confidence shape {conf.shape} != depth shape {depth.shape}")
+        n_valid = int(valid.sum())
+        if confidence_hw is not None:
             valid &= np.nan_to_num(conf, nan=0.0) > self.config.min_confidence
         values = depth[valid]
-        if values.size < self.config.min_valid_pixels:
-            return False
+        check = self._check(values, n_valid, used_range)
+        self._push(check)
+        if values.size < self.config.min_valid_pixels or check.collapsed:
+            return check
         lo, med, hi = np.percentile(values, [self.config.low_percentile, 50.0, self.config.high_percentile])
         self._lows.append(float(lo))
         self._highs.append(float(hi))
         self._scene_depth = float(med)
         self.updates += 1
-        return True
+        return MapCheck(True, check.confident_fraction, check.near_fraction, check.far_fraction, False,
+                        check.saturation_fraction)
+
+    def _check(self, values: np.ndarray, n_valid: int, used_range: tuple[float, float] | None) -> MapCheck:
+        cfg = self.config
+        confident = values.size / n_valid if n_valid else float("nan")
+        near = far = float("nan")
+        if used_range is not None and values.size:
+            band = cfg.saturation_band
+            near = float(np.mean(values <= used_range[0] * (1.0 + band)))
+            far = float(np.mean(values >= used_range[1] * (1.0 - band)))
+        collapsed = bool(n_valid == 0 or confident < cfg.collapse_fraction)
+        return MapCheck(False, confident, near, far, collapsed, cfg.saturation_fraction)
+
+    def _push(self, check: MapCheck) -> None:
+        """Move the bounds out after a saturated or collapsed map; relax them after a good one."""
+        if self.config.mode == FIXED:
+            return
+        step = 1.0 + 2.0 * self.config.margin
+        limit = self.config.depth_max / self.config.depth_min
+        near = check.saturated_near or check.collapsed
+        far = check.saturated_far or check.collapsed
+        self._push_near = min(limit, self._push_near * step) if near else max(1.0, math.sqrt(self._push_near))
+        self._push_far = min(limit, self._push_far * step) if far else max(1.0, math.sqrt(self._push_far))
+        if check.collapsed:
+            self._lows.clear()
+            self._highs.clear()

@@ -11,12 +11,22 @@ Data flow (see docs/node.md)::
 
 Callbacks convert messages, associate them and admit keyframes; the network runs on the worker
 thread. Bad input is dropped with a throttled warning and counted (see /diagnostics); nothing is
-raised out of a callback. Outputs carry the reference image's stamp and optical frame; points are
-in the pose's world frame.
+raised out of a callback. When inputs arrive but no depth comes out for ``diagnostics.silence_s``
+the node says why, with numbers (:mod:`zipmvs_ros.ros.node_silence`). Outputs carry the reference
+image's stamp and optical frame; points are in the pose's world frame.
+
+The depth range of each inference is triangulated from features of the keyframe and its sources
+(``depth.mode: auto``, :mod:`zipmvs_ros.core.range_from_features`), so no range needs to be known.
+
+:class:`ZipMVSNode` is the plain node (starts working in its constructor);
+:class:`zipmvs_ros.ros.node_lifecycle.ZipMVSLifecycleNode` is the managed variant. Both share
+:class:`ZipMVSBase`: ``_configure`` (weights, memory plan, publishers), ``_activate``
+(subscriptions, timers, worker), ``_deactivate`` and ``_cleanup`` undo them.
 """
 from __future__ import annotations
 
 import logging
+import os
 import sys
 import threading
 import time
@@ -34,14 +44,16 @@ from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-from sensor_msgs.msg import CameraInfo, Image, PointCloud2
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
 
-from zipmvs_ros.core.depth_range import DepthRangeEstimator
+from zipmvs_ros.core.depth_range import DepthRangeEstimator, MapCheck
+from zipmvs_ros.core.image_codec import DecodeError, decode_rgb
+from zipmvs_ros.core.range_from_features import FeatureCache, FeatureRange
 from zipmvs_ros.errors import InputError, ZipMVSError
 from zipmvs_ros.core.frame import Frame
 from zipmvs_ros.core.frame_sync import FrameSync, ImageEvent
 from zipmvs_ros.core.fusion import DepthView, fuse_view
-from zipmvs_ros.core.keyframes import KeyframeBuffer, Reason
+from zipmvs_ros.core.keyframes import KeyframeBuffer, Reason, view_score
 from zipmvs_ros.core.poses import AddResult, camera_pose
 from zipmvs_ros.core.rectify import CameraModel, UndistorterCache
 from zipmvs_ros.core.voxel_map import VoxelMap
@@ -49,7 +61,8 @@ from zipmvs_ros.ros.camera_info import camera_info_to_model, pinhole_camera_info
 from zipmvs_ros.ros.conversions import stamp_to_ns
 from zipmvs_ros.ros.images import UnsupportedEncodingError, array_to_image, depth_to_image, image_to_rgb
 from zipmvs_ros.ros.node_outputs import LatencyWindow, depth_points, diagnostics_message, process_rss_mb
-from zipmvs_ros.ros.node_worker import InferenceWorker
+from zipmvs_ros.ros.node_silence import SilenceFacts, SilenceMonitor, silence_reasons
+from zipmvs_ros.ros.node_worker import InferenceWorker, WorkerStats
 from zipmvs_ros.ros.params import DYNAMIC, NodeConfig, declare_node_parameters, validate_changes
 from zipmvs_ros.ros.pointcloud import points_to_pointcloud2
 from zipmvs_ros.ros.poses import pose_msg_to_matrix
@@ -81,6 +94,7 @@ class Job:
     sources: list[Frame]
     world_frame: str
     arrival_s: float  # monotonic time the reference image arrived
+    features: FeatureRange | None = None  # depth range triangulated for this keyframe
 
 
 class Counters:
@@ -96,10 +110,21 @@ class Counters:
 INPUT_COUNTERS = (
     "images", "poses", "camera_infos", "keyframes", "dropped_no_camera_info", "dropped_bad_encoding",
     "dropped_bad_image", "dropped_size_mismatch", "dropped_no_pose", "dropped_pending_overflow",
-    "dropped_duplicate", "rejected_camera_info", "rejected_pose", "time_resets", "keyframes_without_sources",
-    "callback_errors",
+    "dropped_duplicate", "dropped_decode_error", "rejected_camera_info", "rejected_pose", "time_resets",
+    "posed_frames", "keyframes_without_sources", "feature_ranges", "callback_errors", "silent_windows",
 )
-WORKER_COUNTERS = ("depth_published", "inference_failed", "memory_over_budget")
+WORKER_COUNTERS = ("depth_published", "inference_failed", "memory_over_budget", "depth_saturated",
+                   "confidence_collapsed", "points_empty")
+
+
+def set_passive_openmp() -> None:
+    """Idle OpenMP threads sleep instead of spinning (OMP_WAIT_POLICY=PASSIVE, unless set).
+
+    Takes effect only before torch starts its thread pool, so it runs before the pipeline is
+    imported. Spinning threads made a 2-thread forward 10-30x slower on a CPU shared with other
+    processes (see docs/reconstruction.md); sleeping costs next to nothing on an idle machine.
+    """
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 
 def _qos(reliability: str, depth: int) -> QoSProfile:
@@ -109,69 +134,131 @@ def _qos(reliability: str, depth: int) -> QoSProfile:
     )
 
 
-class ZipMVSNode(Node):
-    """The node (see the module docstring). Raises ZipMVSError from ``__init__`` when it cannot start.
+class ZipMVSBase:
+    """The node's behaviour, shared by the plain and the lifecycle node (mixed into an rclpy Node).
 
-    Args:
-        node_name: ROS node name.
-        **kwargs: passed to rclpy's Node (e.g. ``parameter_overrides``, ``context``).
+    ``_setup`` declares and validates the parameters and creates the state; ``_configure`` loads
+    the network and checks the memory plan and creates the publishers; ``_activate`` creates the
+    subscriptions, timers and the inference thread; ``_deactivate`` / ``_cleanup`` undo them.
+    Raises ZipMVSError (ConfigError, MemoryBudgetError, ...) when a step cannot be done.
     """
 
-    def __init__(self, node_name: str = NODE_NAME, **kwargs: object) -> None:
-        super().__init__(node_name, **kwargs)  # type: ignore[arg-type]
-        try:
-            self.config: NodeConfig = declare_node_parameters(self)
-            self._estimator = self._build_estimator(self.config)
-        except BaseException:
-            self.destroy_node()
-            raise
+    def _setup(self) -> None:
+        self.config: NodeConfig = declare_node_parameters(self)
         cfg = self.config
         self._throttle_s = cfg.log_throttle_s
         self._in = Counters(INPUT_COUNTERS)
         self._out = Counters(WORKER_COUNTERS)
+        self._estimator: DepthEstimator | None = None
         self._camera: CameraModel | None = None
         self._undistorters = UndistorterCache()
+        self._world_frame = "world"
+        self._range_lock = threading.Lock()
+        self._latency = LatencyWindow()
+        self._inference_s = LatencyWindow()
+        self._peak_mb = float("nan")
+        self._last_hw: tuple[int, int] | None = None
+        self._last_snapshot: dict[str, int] = {}
+        self._stopping = threading.Event()
+        self._own_publishers: list[object] = []
+        self._input_subscriptions: list[object] = []
+        self._own_timers: list[object] = []
+        self._worker: InferenceWorker[Job] | None = None
+        self._silence = SilenceMonitor(cfg.silence_s)
+        self._silence_reason = ""
+        self._last_output_s = float("-inf")
+        self._last_range: tuple[float, float, str] = (cfg.depth_range.depth_min, cfg.depth_range.depth_max,
+                                                      "parameters")
+        self._reset_state()
+
+    def _reset_state(self) -> None:
+        """Fresh buffers, estimates and the map (at setup and after deactivate)."""
+        cfg = self.config
         self._sync: FrameSync[ImageItem] = FrameSync(cfg.pose_tolerance_ns, cfg.max_pending, cfg.max_wait_s)
         self._keyframes = KeyframeBuffer(cfg.keyframes_max_size, cfg.min_translation_ratio, cfg.min_rotation_deg,
                                          initial_scene_depth=float(np.sqrt(cfg.depth_range.depth_min
                                                                            * cfg.depth_range.depth_max)),
                                          eviction=cfg.eviction)
-        self._world_frame = "world"
-        self._range_lock = threading.Lock()
-        self._depth_range = DepthRangeEstimator(cfg.depth_range)
-        self._latency = LatencyWindow()
-        self._inference_s = LatencyWindow()
-        self._peak_mb = float("nan")
-        self._last_hw: tuple[int, int] | None = None
+        self._features = FeatureCache(cfg.features, max_frames=cfg.keyframes_max_size + 2)
+        self._feature_depth: float | None = None
+        with self._range_lock:
+            self._depth_range = DepthRangeEstimator(cfg.depth_range)
         self._views: OrderedDict[int, DepthView] = OrderedDict()
         self._map = VoxelMap(cfg.map_voxel_size, cfg.map_max_voxels) if cfg.map_enabled else None
         self._map_updates = 0
-        self._last_snapshot: dict[str, int] = {}
-        self._stopping = threading.Event()
+        self._motion = (float("nan"), float("nan"))  # largest (translation ratio, rotation) since a keyframe
+        self._best_source_score = float("nan")
+        self._saturation = ""
+        self._busy_since: float | None = None
 
-        in_qos = _qos(cfg.input_reliability, cfg.input_depth)
+    def _configure(self) -> None:
+        """Load the weights, check the memory plan, create the publishers."""
+        cfg = self.config
+        self._estimator = self._build_estimator(cfg)
         out_qos = _qos(cfg.output_reliability, cfg.output_depth)
-        self._pub_depth = self.create_publisher(Image, "depth", out_qos)
-        self._pub_depth_info = self.create_publisher(CameraInfo, "depth/camera_info", out_qos)
-        self._pub_conf = self.create_publisher(Image, "confidence", out_qos)
-        self._pub_points = self.create_publisher(PointCloud2, "points", out_qos) if cfg.points_enabled else None
-        self._pub_map = self.create_publisher(PointCloud2, "map_points", out_qos) if cfg.map_enabled else None
-        self._pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
-        self.create_subscription(CameraInfo, "camera_info", self._guarded(self._on_camera_info), in_qos)
-        self.create_subscription(POSE_CLASSES[cfg.pose_type], "pose", self._guarded(self._on_pose), in_qos)
-        self.create_subscription(Image, "image", self._guarded(self._on_image), in_qos)
-        steady = Clock(clock_type=ClockType.STEADY_TIME)
-        self.create_timer(HOUSEKEEPING_S, self._guarded(self._release_ready), clock=steady)
-        self.create_timer(cfg.diagnostics_period_s, self._publish_diagnostics, clock=steady)
-        self.add_on_set_parameters_callback(self._on_set_parameters)
+        pub = self.create_publisher
+        self._pub_depth = pub(Image, "depth", out_qos)
+        self._pub_depth_info = pub(CameraInfo, "depth/camera_info", out_qos)
+        self._pub_conf = pub(Image, "confidence", out_qos)
+        self._pub_points = pub(PointCloud2, "points", out_qos) if cfg.points_enabled else None
+        self._pub_map = pub(PointCloud2, "map_points", out_qos) if cfg.map_enabled else None
+        self._pub_diag = pub(DiagnosticArray, "/diagnostics", 10)
+        self._own_publishers = [p for p in (self._pub_depth, self._pub_depth_info, self._pub_conf, self._pub_points,
+                                        self._pub_map, self._pub_diag) if p is not None]
 
-        self._worker: InferenceWorker[Job] = InferenceWorker(self._process, self._on_job_error)
+    def _activate(self) -> None:
+        """Subscribe to the inputs, start the timers and the inference thread."""
+        cfg = self.config
+        in_qos = _qos(cfg.input_reliability, cfg.input_depth)
+        sub = self.create_subscription
+        self._stopping.clear()
+        self._worker = InferenceWorker(self._process, self._on_job_error)
         self._worker.start()
+        if cfg.image_transport == "compressed":
+            image_sub = sub(CompressedImage, self.image_topic(), self._guarded(self._on_compressed), in_qos)
+        else:
+            image_sub = sub(Image, "image", self._guarded(self._on_image), in_qos)
+        self._input_subscriptions = [
+            sub(CameraInfo, "camera_info", self._guarded(self._on_camera_info), in_qos),
+            sub(POSE_CLASSES[cfg.pose_type], "pose", self._guarded(self._on_pose), in_qos),
+            image_sub,
+        ]
+        steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self._own_timers = [self.create_timer(HOUSEKEEPING_S, self._guarded(self._housekeeping), clock=steady),
+                        self.create_timer(cfg.diagnostics_period_s, self._publish_diagnostics, clock=steady)]
+        self._silence.output(time.monotonic(), self._counts())
+        self._last_output_s = float("-inf")
+        self.get_logger().info(f"listening on {self.image_topic()} ({cfg.image_transport}), "
+                               f"{self.resolve_topic_name('camera_info')}, {self.resolve_topic_name('pose')} "
+                               f"({cfg.pose_type}); depth range mode {cfg.depth_range.mode}")
+
+    def _deactivate(self, timeout_s: float = 10.0) -> None:
+        """Unsubscribe, stop the timers and the inference thread, forget buffered frames."""
+        for s in self._input_subscriptions:
+            self.destroy_subscription(s)  # type: ignore[arg-type]
+        for t in self._own_timers:
+            self.destroy_timer(t)  # type: ignore[arg-type]
+        self._input_subscriptions, self._own_timers = [], []
+        self.close(timeout_s)
+        self._reset_state()
+
+    def _cleanup(self) -> None:
+        """Destroy the publishers and release the network."""
+        for p in self._own_publishers:
+            self.destroy_publisher(p)  # type: ignore[arg-type]
+        self._own_publishers = []
+        self._estimator = None
+
+    def image_topic(self) -> str:
+        """Resolved image topic: ``image`` (raw) or ``<image>/compressed`` (image_transport's name)."""
+        base = self.resolve_topic_name("image")
+        return base + "/compressed" if self.config.image_transport == "compressed" else base
 
     # ----------------------------------------------------------------- start-up
 
     def _build_estimator(self, cfg: NodeConfig) -> DepthEstimator:
         """Load the network and check the memory budget (MemoryBudgetError when nothing fits)."""
+        set_passive_openmp()
         import torch
 
         from zipmvs_ros.core.pipeline import DepthEstimator
@@ -186,7 +273,8 @@ class ZipMVSNode(Node):
         self.get_logger().info(
             f"ZipMVS on {cfg.device}/{cfg.dtype}, {cfg.n_views} views, max_memory_mb={cfg.max_memory_mb:g}: "
             f"{cfg.plan_image_hw[0]}x{cfg.plan_image_hw[1]} images run at {hw[0]}x{hw[1]} "
-            f"(predicted peak {est.planner.predict_mb(hw, cfg.n_views):.0f} MB)"
+            f"(predicted peak {est.planner.predict_mb(hw, cfg.n_views):.0f} MB, "
+            f"{torch.get_num_threads()} threads, OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY')})"
         )
         return est
 
@@ -238,12 +326,7 @@ class ZipMVSNode(Node):
     def _on_image(self, msg: Image) -> None:
         arrival = time.monotonic()
         self._in.inc("images")
-        camera = self._camera
-        if camera is None:
-            self._in.inc("dropped_no_camera_info")
-            self.get_logger().warning("image dropped: no valid CameraInfo received yet on "
-                                      f"{self.resolve_topic_name('camera_info')}",
-                                      throttle_duration_sec=self._throttle_s)
+        if not self._has_camera_info():
             return
         try:
             rgb = image_to_rgb(msg, self.config.mono16_max)
@@ -255,14 +338,41 @@ class ZipMVSNode(Node):
             self._in.inc("dropped_bad_image")
             self.get_logger().warning(f"image dropped: {err}", throttle_duration_sec=self._throttle_s)
             return
+        self._accept(rgb, stamp_to_ns(msg.header.stamp), msg.header.frame_id, arrival)
+
+    def _on_compressed(self, msg: CompressedImage) -> None:
+        arrival = time.monotonic()
+        self._in.inc("images")
+        if not self._has_camera_info():
+            return
+        try:
+            rgb = decode_rgb(msg.data, msg.format)
+        except DecodeError as err:
+            self._in.inc("dropped_decode_error")
+            self.get_logger().warning(f"image dropped: {err}", throttle_duration_sec=self._throttle_s)
+            return
+        self._accept(rgb, stamp_to_ns(msg.header.stamp), msg.header.frame_id, arrival)
+
+    def _has_camera_info(self) -> bool:
+        if self._camera is not None:
+            return True
+        self._in.inc("dropped_no_camera_info")
+        self.get_logger().warning("image dropped: no valid CameraInfo received yet on "
+                                  f"{self.resolve_topic_name('camera_info')}", throttle_duration_sec=self._throttle_s)
+        return False
+
+    def _accept(self, rgb: np.ndarray, stamp_ns: int, frame_id: str, arrival: float) -> None:
+        """Undistort a decoded (H, W, 3) RGB image and queue it for its pose."""
+        camera = self._camera
+        if camera is None:
+            return
         try:
             rect, K = self._undistorters.get(camera)(rgb)
         except InputError as err:
             self._in.inc("dropped_size_mismatch")
             self.get_logger().warning(f"image dropped: {err}", throttle_duration_sec=self._throttle_s)
             return
-        stamp_ns = stamp_to_ns(msg.header.stamp)
-        adm = self._sync.add_image(stamp_ns, ImageItem(rect, K, msg.header.frame_id), arrival)
+        adm = self._sync.add_image(stamp_ns, ImageItem(rect, K, frame_id), arrival)
         if adm.event is ImageEvent.DUPLICATE:
             self._in.inc("dropped_duplicate")
             self.get_logger().warning(f"image dropped: stamp {stamp_ns} ns was already received (duplicate frame)",
@@ -274,6 +384,7 @@ class ZipMVSNode(Node):
                 f"image stamps went backwards to {stamp_ns} ns (looping bag or restarted camera): "
                 "keyframes and waiting images cleared", throttle_duration_sec=self._throttle_s)
             self._keyframes.clear()
+            self._features.clear()
         if adm.dropped:
             self._in.inc("dropped_pending_overflow", len(adm.dropped))
             self.get_logger().warning(
@@ -297,11 +408,18 @@ class ZipMVSNode(Node):
         except ZipMVSError as err:  # never raise out of a callback
             self.get_logger().error(f"frame dropped: {err}", throttle_duration_sec=self._throttle_s)
 
-    def _admit(self, item: ImageItem, stamp_ns: int, arrival_s: float, world_T_body: np.ndarray) -> None:
-        frame = Frame(item.rgb, item.K, camera_pose(world_T_body, self.config.body_T_cam), stamp_ns,
-                      item.frame_id)
+    def _scene_depth(self) -> float | None:
+        """Scene depth for keyframe spacing and view scores: triangulated if known, else the last map's."""
+        if self._feature_depth is not None:
+            return self._feature_depth
         with self._range_lock:
-            scene = self._depth_range.scene_depth
+            return self._depth_range.scene_depth
+
+    def _admit(self, item: ImageItem, stamp_ns: int, arrival_s: float, world_T_body: np.ndarray) -> None:
+        cfg = self.config
+        frame = Frame(item.rgb, item.K, camera_pose(world_T_body, cfg.body_T_cam), stamp_ns, item.frame_id)
+        self._in.inc("posed_frames")
+        scene = self._scene_depth()
         if scene is not None and scene > 0:
             self._keyframes.set_scene_depth(scene)
         adm = self._keyframes.add(frame)
@@ -309,17 +427,41 @@ class ZipMVSNode(Node):
             self._in.inc("dropped_duplicate")
             return
         if not adm.admitted:
+            t, r = self._motion
+            self._motion = (float(np.fmax(t, adm.translation_ratio)), float(np.fmax(r, adm.rotation_deg)))
             return
+        self._motion = (float("nan"), float("nan"))
         self._in.inc("keyframes")
-        sources = self._keyframes.select_sources(frame, self.config.n_views - 1, self.config.min_score)
-        if len(sources) < self.config.min_sources:
+        sources = self._keyframes.select_sources(frame, cfg.n_views - 1, cfg.min_score)
+        features = self._triangulate(frame, sources) if cfg.depth_range.mode == "auto" else None
+        if features is not None and not sources:  # scored at a wrong scene depth before: score again
+            sources = self._keyframes.select_sources(frame, cfg.n_views - 1, cfg.min_score)
+        if len(sources) < cfg.min_sources:
             self._in.inc("keyframes_without_sources")
-            self.get_logger().debug(f"keyframe {stamp_ns} has {len(sources)} usable sources, "
-                                    f"needs {self.config.min_sources}")
+            others = [k for k in self._keyframes.keyframes if k.stamp_ns != stamp_ns]
+            depth = self._keyframes.scene_depth
+            self._best_source_score = max((view_score(frame, k, depth) for k in others), default=float("nan"))
+            self.get_logger().debug(f"keyframe {stamp_ns} has {len(sources)} usable sources, needs {cfg.min_sources}")
             return
-        if self._worker.submit(Job(frame, sources, self._world_frame, arrival_s)):
-            self.get_logger().warning("inference is slower than keyframes arrive: an older keyframe was dropped "
-                                      "(newest wins)", throttle_duration_sec=self._throttle_s)
+        if self._worker is not None and self._worker.submit(Job(frame, sources, self._world_frame, arrival_s,
+                                                                features)):
+            stats = self._worker.stats()
+            self.get_logger().warning(
+                f"inference (median {self._inference_s.percentile(50):.2g} s) is slower than keyframes arrive: "
+                f"an older keyframe was dropped (newest wins; {stats.dropped} of {stats.submitted} dropped so far)",
+                throttle_duration_sec=self._throttle_s)
+
+    def _triangulate(self, frame: Frame, sources: list[Frame]) -> FeatureRange | None:
+        """Depth range of a new keyframe from features matched with its sources (or the last keyframes)."""
+        partners = sources or [k for k in self._keyframes.keyframes[-4:] if k.stamp_ns != frame.stamp_ns]
+        if not partners:
+            return None
+        features = self._features.depth_range(frame, partners)
+        if features is not None:
+            self._in.inc("feature_ranges")
+            self._feature_depth = features.median
+            self._keyframes.set_scene_depth(features.median)
+        return features
 
     def _on_set_parameters(self, params: list[Parameter]) -> SetParametersResult:
         ours = [p for p in params if p.name in DYNAMIC]
@@ -334,13 +476,22 @@ class ZipMVSNode(Node):
 
     def _process(self, job: Job) -> None:
         cfg = self.config
+        estimator = self._estimator
+        if estimator is None:
+            return
         with self._range_lock:
-            d_min, d_max = self._depth_range.current()
-        result = self._estimator.estimate(job.ref, job.sources, d_min, d_max)
+            d_min, d_max = self._depth_range.current(job.features)
+        self._last_range = (d_min, d_max, "features" if job.features is not None else cfg.depth_range.mode)
+        self._busy_since = time.monotonic()
+        try:
+            result = estimator.estimate(job.ref, job.sources, d_min, d_max)
+        finally:
+            self._busy_since = None
         with self._range_lock:
-            self._depth_range.update(result.depth, result.confidence)
+            check = self._depth_range.update(result.depth, result.confidence, (d_min, d_max))
         if self._stopping.is_set() or not self.context.ok():
             return
+        self._report_map(check, d_min, d_max)
         ref = job.ref
         stamp, frame_id = ref.stamp_ns, ref.frame_id
         self._pub_depth.publish(depth_to_image(result.depth, stamp, frame_id))
@@ -362,8 +513,34 @@ class ZipMVSNode(Node):
             xyz, rgb = depth_points(result.depth, conf, result.K, ref.world_T_cam, ref.image,
                                     cfg.points_min_confidence, cfg.points_stride)
             self._pub_points.publish(points_to_pointcloud2(xyz, rgb, stamp, job.world_frame))
+            if len(xyz) == 0:
+                self._out.inc("points_empty")
+                self.get_logger().warning(f"points empty: no pixel has confidence > points.min_confidence="
+                                          f"{cfg.points_min_confidence:g} (highest {float(conf.max()):.3g})",
+                                          throttle_duration_sec=self._throttle_s)
+        self._last_output_s = time.monotonic()
         if self._map is not None:
             self._update_map(job, result, conf)
+
+    def _report_map(self, check: MapCheck, d_min: float, d_max: float) -> None:
+        """Count and warn about a depth map that saturated at a range bound or lost its confidence."""
+        mode = self.config.depth_range.mode
+        if check.saturated:
+            self._out.inc("depth_saturated")
+            far = check.saturated_far
+            frac, bound = (check.far_fraction, d_max) if far else (check.near_fraction, d_min)
+            self._saturation = (f"{frac:.0%} of confident pixels within 2 % of the {'far' if far else 'near'} "
+                                f"bound {bound:.4g} m of {d_min:.4g}..{d_max:.4g} m")
+            advice = (f"the scene reaches beyond it: {'raise depth.max' if far else 'lower depth.min'} or use "
+                      "depth.mode auto" if mode == "fixed" else "that bound moves out for the next maps")
+            self.get_logger().warning(f"depth saturated: {self._saturation}; {advice}",
+                                      throttle_duration_sec=self._throttle_s)
+        if check.collapsed:
+            self._out.inc("confidence_collapsed")
+            self.get_logger().warning(
+                f"confidence collapsed: {check.confident_fraction:.1%} of the pixels have confidence > "
+                f"{self.config.depth_range.min_confidence:g} (range {d_min:.4g}..{d_max:.4g} m)",
+                throttle_duration_sec=self._throttle_s)
 
     def _update_map(self, job: Job, result: DepthResult, conf: np.ndarray) -> None:
         """Fuse the new depth map against its sources' maps and add the consistent points to the map."""
@@ -392,12 +569,45 @@ class ZipMVSNode(Node):
 
     # ----------------------------------------------------------------- diagnostics and shutdown
 
+    def _counts(self) -> dict[str, int]:
+        counts = dict(self._in.values)
+        counts.update(self._out.values)
+        counts["dropped_newest_wins"] = self._worker.stats().dropped if self._worker is not None else 0
+        return counts
+
+    def _housekeeping(self) -> None:
+        """Release images whose pose came; say why when inputs arrive and no depth comes out."""
+        self._release_ready()
+        now = time.monotonic()
+        delta = self._silence.check(now, self._counts(), self._last_output_s)
+        if delta is None:
+            if now - max(self._last_output_s, self._silence.window_start) < self.config.silence_s:
+                self._silence_reason = ""
+            return
+        self._in.inc("silent_windows")
+        t, r = self._motion
+        busy = self._busy_since
+        facts = SilenceFacts(
+            image_topic=self.image_topic(), camera_info_topic=self.resolve_topic_name("camera_info"),
+            pose_topic=self.resolve_topic_name("pose"), pose_tolerance_s=self.config.pose_tolerance_ns / 1e9,
+            max_wait_s=self.config.max_wait_s, has_camera_info=self._camera is not None,
+            images_waiting=len(self._sync), translation_ratio=t, rotation_deg=r,
+            scene_depth=self._keyframes.scene_depth, min_translation_ratio=self.config.min_translation_ratio,
+            min_rotation_deg=self.config.min_rotation_deg, min_sources=self.config.min_sources,
+            best_source_score=self._best_source_score, min_score=self.config.min_score,
+            saturation=self._saturation, inference_median_s=self._inference_s.percentile(50),
+            worker_busy_s=0.0 if busy is None else now - busy)
+        self._silence_reason = "; ".join(silence_reasons(delta, facts))
+        self.get_logger().warning(
+            f"no depth published for {self.config.silence_s:g} s while inputs arrive ({delta.get('images', 0)} "
+            f"images, {delta.get('poses', 0)} poses, {delta.get('camera_infos', 0)} CameraInfo): "
+            f"{self._silence_reason}")
+
     def diagnostics_values(self) -> dict[str, object]:
         """Every counter and gauge published on /diagnostics."""
-        stats = self._worker.stats()
+        stats = self._worker.stats() if self._worker is not None else WorkerStats()
         rss, max_rss = process_rss_mb()
-        with self._range_lock:
-            d_min, d_max = self._depth_range.current()
+        d_min, d_max, origin = self._last_range
         hw = self._last_hw
         values: dict[str, object] = {
             "device": f"{self.config.device}/{self.config.dtype}",
@@ -410,13 +620,17 @@ class ZipMVSNode(Node):
             "max_memory_mb": self.config.max_memory_mb,
             "rss_mb": rss,
             "max_rss_mb": max_rss,
+            "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", ""),
             "depth_range_m": f"{d_min:.4g}..{d_max:.4g}",
+            "depth_range_source": origin,
+            "scene_depth_m": self._keyframes.scene_depth,
             "keyframes_held": len(self._keyframes),
             "jobs_submitted": stats.submitted,
             "dropped_newest_wins": stats.dropped,
             "jobs_processed": stats.processed,
-            "jobs_pending": self._worker.pending,
+            "jobs_pending": self._worker.pending if self._worker is not None else 0,
             "worker_busy": stats.busy,
+            "silence_reason": self._silence_reason or "none",
         }
         values.update(self._in.values)
         values.update(self._out.values)
@@ -426,7 +640,8 @@ class ZipMVSNode(Node):
         try:
             values = self.diagnostics_values()
             counts = {k: int(v) for k, v in values.items() if k.startswith("dropped") or k.endswith("failed")
-                      or k.startswith("rejected")}
+                      or k.startswith("rejected") or k in ("depth_saturated", "confidence_collapsed",
+                                                            "points_empty", "silent_windows")}
             grown = sorted(k for k, v in counts.items() if v > self._last_snapshot.get(k, 0))
             self._last_snapshot = counts
             level, message = DiagnosticStatus.OK, "running"
@@ -434,6 +649,8 @@ class ZipMVSNode(Node):
                 level, message = DiagnosticStatus.WARN, "since last report: " + ", ".join(grown)
             if self._out.values["depth_published"] == 0:
                 message = "waiting for keyframes" if not grown else message
+            if self._silence_reason:
+                level, message = DiagnosticStatus.WARN, f"no depth: {self._silence_reason}"
             self._pub_diag.publish(diagnostics_message(self.get_clock().now().to_msg(), f"{self.get_name()}: depth",
                                                        self.get_fully_qualified_name(), level, message, values))
         except Exception as err:  # noqa: BLE001 - diagnostics must never stop the executor
@@ -442,12 +659,35 @@ class ZipMVSNode(Node):
     def close(self, timeout_s: float = 10.0) -> None:
         """Stop the worker (waits for the inference in progress, at most ``timeout_s``)."""
         self._stopping.set()
-        if not self._worker.stop(timeout_s):
+        worker, self._worker = self._worker, None
+        if worker is not None and not worker.stop(timeout_s):
             self.get_logger().warning(f"inference thread still busy after {timeout_s:g} s; exiting anyway")
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Console script ``zipmvs-node`` / ``zipmvs_node``: run until Ctrl-C or SIGTERM.
+class ZipMVSNode(ZipMVSBase, Node):
+    """The plain node: configured and active from its constructor (see the module docstring).
+
+    Raises ZipMVSError from ``__init__`` when it cannot start.
+
+    Args:
+        node_name: ROS node name.
+        **kwargs: passed to rclpy's Node (e.g. ``parameter_overrides``, ``context``).
+    """
+
+    def __init__(self, node_name: str = NODE_NAME, **kwargs: object) -> None:
+        super().__init__(node_name, **kwargs)  # type: ignore[arg-type]
+        try:
+            self._setup()
+            self._configure()
+        except BaseException:
+            self.destroy_node()
+            raise
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self._activate()
+
+
+def spin_node(make_node: Callable[[], Node], program: str, argv: list[str] | None = None) -> int:
+    """Init rclpy, build the node, spin until Ctrl-C or SIGTERM, clean up; returns the exit status.
 
     Exit status: 0 after a clean stop, 1 when the node cannot start (weights, memory budget,
     device), 2 on invalid parameters.
@@ -457,30 +697,37 @@ def main(argv: list[str] | None = None) -> int:
 
     from zipmvs_ros.errors import ConfigError
 
+    set_passive_openmp()  # before anything can start torch's threads
     logging.basicConfig(level=logging.INFO, format="[%(levelname)s] [%(name)s]: %(message)s", stream=sys.stderr)
-    args = sys.argv if argv is None else ["zipmvs_node", *argv]
+    args = sys.argv if argv is None else [program, *argv]
     rclpy.init(args=args)  # installs SIGINT and SIGTERM handlers that shut the context down
-    node: ZipMVSNode | None = None
+    node: Node | None = None
     status = 0
     try:
-        node = ZipMVSNode()
+        node = make_node()
         executor = SingleThreadedExecutor()
         executor.add_node(node)
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except ConfigError as err:
-        print(f"zipmvs_node: invalid parameters: {err}", file=sys.stderr)
+        print(f"{program}: invalid parameters: {err}", file=sys.stderr)
         status = 2
     except ZipMVSError as err:
-        print(f"zipmvs_node: cannot start: {err}", file=sys.stderr)
+        print(f"{program}: cannot start: {err}", file=sys.stderr)
         status = 1
     finally:
         if node is not None:
-            node.close()
+            if isinstance(node, ZipMVSBase):
+                node.close()
             node.destroy_node()
         rclpy.try_shutdown()
     return status
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Console script ``zipmvs-node`` / ``zipmvs_node``: run until Ctrl-C or SIGTERM (see :func:`spin_node`)."""
+    return spin_node(ZipMVSNode, "zipmvs_node", argv)
 
 
 if __name__ == "__main__":

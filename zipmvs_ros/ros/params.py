@@ -22,6 +22,7 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 
 from zipmvs_ros.core.depth_range import DepthRangeConfig
+from zipmvs_ros.core.range_from_features import FeatureRangeConfig
 from zipmvs_ros.errors import ConfigError, InputError
 from zipmvs_ros.core.fusion import FusionConfig
 from zipmvs_ros.core.poses import extrinsic_from_params
@@ -74,15 +75,34 @@ SPECS: tuple[ParamSpec, ...] = (
     ParamSpec("views.min_sources", 1, "keyframes with fewer selected sources are skipped", low=1, high=15),
     ParamSpec("views.min_score", 1e-3, "sources with a view score at or below this are not used",
               low=0.0, high=1.0),
-    ParamSpec("depth.mode", "fixed", "fixed: search [depth.min, depth.max]; auto: estimate the range "
-              "from the last depth maps inside that envelope", choices=("fixed", "auto")),
-    ParamSpec("depth.min", 0.3, "smallest depth searched (m)", low=1e-6, high=1e9),
-    ParamSpec("depth.max", 20.0, "largest depth searched (m)", low=1e-6, high=1e9),
-    ParamSpec("depth.margin", 0.2, "auto mode: relative widening of the estimated range", low=0.0, high=0.99),
-    ParamSpec("depth.history", 3, "auto mode: number of past depth maps the range spans", low=1, high=100),
-    ParamSpec("depth.low_percentile", 2.0, "auto mode: lower percentile of a map's depths", low=0.0, high=49.9),
-    ParamSpec("depth.high_percentile", 98.0, "auto mode: upper percentile of a map's depths", low=50.1, high=100.0),
-    ParamSpec("depth.min_confidence", 0.3, "auto mode: confidence a pixel needs to count", low=0.0, high=0.99),
+    ParamSpec("image.transport", "raw", "raw: sensor_msgs/Image on `image`; compressed: "
+              "sensor_msgs/CompressedImage (jpeg/png) on `<image>/compressed`, as image_transport names it",
+              choices=("raw", "compressed")),
+    ParamSpec("depth.mode", "auto", "auto: the range of each inference is triangulated from features with the "
+              "poses (then the last depth maps, then [depth.min, depth.max]); fixed: search [depth.min, "
+              "depth.max]; maps: estimate the range from the last depth maps inside that envelope",
+              choices=("auto", "fixed", "maps")),
+    ParamSpec("depth.min", 0.1, "smallest depth searched (m); the envelope in auto / maps mode", low=1e-6, high=1e9),
+    ParamSpec("depth.max", 1000.0, "largest depth searched (m); the envelope in auto / maps mode",
+              low=1e-6, high=1e9),
+    ParamSpec("depth.margin", 0.2, "auto / maps mode: relative widening of the range from the maps",
+              low=0.0, high=0.99),
+    ParamSpec("depth.history", 3, "auto / maps mode: number of past depth maps the range spans", low=1, high=100),
+    ParamSpec("depth.low_percentile", 2.0, "auto / maps mode: lower percentile of a map's depths",
+              low=0.0, high=49.9),
+    ParamSpec("depth.high_percentile", 98.0, "auto / maps mode: upper percentile of a map's depths",
+              low=50.1, high=100.0),
+    ParamSpec("depth.min_confidence", 0.3, "confidence a pixel needs to count in the range and saturation "
+              "checks", low=0.0, high=0.99),
+    ParamSpec("depth.saturation_fraction", 0.1, "share of confident pixels within 2 % of a range bound that "
+              "counts as saturated (warned, counted; auto / maps mode push that bound out)", low=0.001, high=0.99),
+    ParamSpec("depth.features.max_features", 1000, "auto mode: ORB features per keyframe", low=10, high=100000),
+    ParamSpec("depth.features.min_points", 15, "auto mode: fewest triangulated points that set the range",
+              low=3, high=100000),
+    ParamSpec("depth.features.min_parallax_deg", 0.5, "auto mode: smallest ray angle of a triangulated point "
+              "(deg)", low=0.01, high=45.0),
+    ParamSpec("depth.features.margin", 0.5, "auto mode: the 2nd / 98th percentile of the point depths are "
+              "divided / multiplied by 1 + margin", low=0.0, high=10.0),
     ParamSpec("model.weights", "", "checkpoint path; empty: the shipped weights"),
     ParamSpec("model.device", "cpu", "torch device, e.g. cpu, cuda, cuda:1"),
     ParamSpec("model.dtype", "fp32", "fp32, or fp16 / bf16 on CUDA", choices=("fp32", "fp16", "bf16")),
@@ -108,6 +128,8 @@ SPECS: tuple[ParamSpec, ...] = (
     ParamSpec("map.geo_depth", 0.01, "consistency: largest relative depth difference", low=1e-6, high=1.0),
     ParamSpec("map.publish_every", 1, "publish map_points after every n-th depth map", low=1, high=10000),
     ParamSpec("diagnostics.period_s", 1.0, "period of /diagnostics (s)", low=0.01, high=3600.0),
+    ParamSpec("diagnostics.silence_s", 5.0, "when inputs arrive but no depth was published for this long "
+              "(s), warn with the reason", low=0.1, high=3600.0),
     ParamSpec("log_throttle_s", 5.0, "shortest interval between two warnings of one kind (s)",
               low=0.0, high=3600.0),
 )
@@ -128,6 +150,7 @@ class NodeConfig:
     max_pending: int
     max_wait_s: float
     mono16_max: int
+    image_transport: str
     input_reliability: str
     input_depth: int
     output_reliability: str
@@ -140,6 +163,7 @@ class NodeConfig:
     min_sources: int
     min_score: float
     depth_range: DepthRangeConfig
+    features: FeatureRangeConfig
     weights: str | None
     device: str
     dtype: str
@@ -158,6 +182,7 @@ class NodeConfig:
     map_fusion: FusionConfig
     map_publish_every: int
     diagnostics_period_s: float
+    silence_s: float
     log_throttle_s: float
 
 
@@ -256,7 +281,12 @@ def config_from_values(values: Mapping[str, Any]) -> NodeConfig:
             low_percentile=v["depth.low_percentile"], high_percentile=v["depth.high_percentile"],
             history=v["depth.history"], min_confidence=v["depth.min_confidence"],
             min_ratio=min(1.2, v["depth.max"] / v["depth.min"]) if v["depth.max"] > v["depth.min"] else 1.2,
+            saturation_fraction=v["depth.saturation_fraction"],
         )
+        features = FeatureRangeConfig(max_features=v["depth.features.max_features"],
+                                      min_points=v["depth.features.min_points"],
+                                      min_parallax_deg=v["depth.features.min_parallax_deg"],
+                                      margin=v["depth.features.margin"])
         fusion = FusionConfig(conf_threshold=v["points.min_confidence"], geo_pixel=v["map.geo_pixel"],
                               geo_depth=v["map.geo_depth"], min_consistent=v["map.min_consistent"])
     except ConfigError as err:
@@ -268,6 +298,7 @@ def config_from_values(values: Mapping[str, Any]) -> NodeConfig:
         max_pending=v["sync.max_pending"],
         max_wait_s=v["sync.max_wait_s"],
         mono16_max=v["image.mono16_max"],
+        image_transport=v["image.transport"],
         input_reliability=v["input_qos.reliability"],
         input_depth=v["input_qos.depth"],
         output_reliability=v["output_qos.reliability"],
@@ -280,6 +311,7 @@ def config_from_values(values: Mapping[str, Any]) -> NodeConfig:
         min_sources=v["views.min_sources"],
         min_score=v["views.min_score"],
         depth_range=depth_range,
+        features=features,
         weights=v["model.weights"] or None,
         device=device,
         dtype=v["model.dtype"],
@@ -298,6 +330,7 @@ def config_from_values(values: Mapping[str, Any]) -> NodeConfig:
         map_fusion=fusion,
         map_publish_every=v["map.publish_every"],
         diagnostics_period_s=v["diagnostics.period_s"],
+        silence_s=v["diagnostics.silence_s"],
         log_throttle_s=v["log_throttle_s"],
     )
 
