@@ -318,3 +318,43 @@ def test_metadata_version_8(tmp_path: Path) -> None:
     assert [r.topic for r in bags.iter_bag(tmp_path / "v8")] == ["/p", bags.INFO_TOPIC]
     with pytest.raises(BagError, match="version 8 or 9"):
         bags.BagWriter(tmp_path / "v7", version=7)
+
+
+def test_compressed_image_pose_types_and_extrinsic(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """--compressed png: CompressedImage on image_raw/compressed (lossless round trip); Odometry and
+    PoseWithCovarianceStamped poses carry world_T_body = world_T_cam @ inv(body_T_cam)."""
+    from rclpy.serialization import deserialize_message
+    from sensor_msgs.msg import CompressedImage
+
+    from zipmvs_ros.core.poses import extrinsic_from_params
+    from zipmvs_ros.tools import make_bag
+
+    fake = types.ModuleType("zipmvs_ros.data.synthetic")
+    fake.render_sequence = _fake_render_sequence  # type: ignore[attr-defined]
+    monkeypatch.setitem(sys.modules, "zipmvs_ros.data.synthetic", fake)
+    extr = [0.1, 0.0, 0.25, -0.5, 0.5, -0.5, 0.5]
+    out = tmp_path / "odom"
+    assert make_bag.main([str(out), "--frames", "3", "--size", "12x16", "--compressed", "png", "--pose-type",
+                          "Odometry", "--body-T-camera", *map(str, extr)]) == 0
+    topics = {t: m.msgtype for t, m in bags.read_bag_info(out).topics.items()}
+    assert topics["/camera/image_raw/compressed"] == "sensor_msgs/msg/CompressedImage"
+    assert topics["/camera/pose"] == "nav_msgs/msg/Odometry" and "/camera/image_raw" not in topics
+    raw = next(bags.iter_bag(out, ["/camera/image_raw/compressed"]))
+    msg = deserialize_message(raw.data, CompressedImage)  # rclpy reads what rosbags wrote
+    assert "png" in msg.format and bytes(msg.data[:4]) == b"\x89PNG"
+    frames, _, _ = _fake_render_sequence(seed=0, family="space", n_frames=3, hw=(12, 16), motion="orbit")
+    got = bags.read_frames(out)
+    body_T_cam = extrinsic_from_params(extr[:3], extr[3:])
+    for a, b in zip(got, frames):
+        np.testing.assert_array_equal(a.image, b.image)  # png is lossless
+        np.testing.assert_allclose(a.world_T_cam @ body_T_cam, b.world_T_cam, atol=1e-9)
+    assert bags.read_sequence_info(out)["pose_type"] == "Odometry"
+    # PoseWithCovarianceStamped + jpeg (lossy: close, not equal).
+    out2 = bags.write_sequence(tmp_path / "cov", plane_frames(), image_format="jpeg",
+                               pose_type="PoseWithCovarianceStamped")
+    assert bags.read_bag_info(out2).topics["/camera/pose"].msgtype == "geometry_msgs/msg/PoseWithCovarianceStamped"
+    for a, b in zip(bags.read_frames(out2), plane_frames()):
+        np.testing.assert_allclose(a.world_T_cam, b.world_T_cam, atol=1e-9)
+        assert np.corrcoef(a.image.astype(float).ravel(), b.image.astype(float).ravel())[0, 1] > 0.8  # 2-px checkers: jpeg blurs
+    with pytest.raises(InputError, match="image_format"):
+        bags.write_sequence(tmp_path / "bad", plane_frames(), image_format="gif")

@@ -30,7 +30,8 @@ from rosbags.rosbag2 import CompressionFormat, CompressionMode, Reader, StorageP
 from rosbags.typesys import Stores, get_typestore
 from rosbags.typesys.store import Typestore
 
-from zipmvs_ros.core.camera import validate_intrinsics, validate_pose
+from zipmvs_ros.core.camera import invert_pose, validate_intrinsics, validate_pose
+from zipmvs_ros.core.image_codec import FORMATS, decode_rgb, encode_rgb
 from zipmvs_ros.errors import BagError, InputError
 from zipmvs_ros.core.frame import Frame
 from zipmvs_ros.core.poses import quat_to_rotmat, rotmat_to_quat
@@ -38,6 +39,8 @@ from zipmvs_ros.core.poses import quat_to_rotmat, rotmat_to_quat
 LOG = logging.getLogger(__name__)
 
 INFO_TOPIC = "/zipmvs/info"
+#: Pose message types :meth:`BagWriter.write_frame` can write.
+POSE_TYPES = ("PoseStamped", "PoseWithCovarianceStamped", "Odometry")
 INFO_CUSTOM_KEY = "zipmvs.info"
 # rosbag2 writes "infinite" QoS durations as the largest (sec, nsec) an rmw_time_t holds.
 _INFINITE = QosTime(9223372036, 854775807)
@@ -145,8 +148,10 @@ def make_camera_info_msg(
     )
 
 
-def make_pose_msg(ts: Typestore, world_T_cam: np.ndarray, stamp_ns: int, frame_id: str = "world") -> Any:
-    """geometry_msgs/PoseStamped of the camera optical frame in ``frame_id`` (4x4 world_T_cam)."""
+def make_pose_msg(ts: Typestore, world_T_cam: np.ndarray, stamp_ns: int, frame_id: str = "world",
+                  pose_type: str = "PoseStamped", child_frame_id: str = "base_link") -> Any:
+    """A (4, 4) pose in ``frame_id`` as geometry_msgs/PoseStamped, PoseWithCovarianceStamped or
+    nav_msgs/Odometry (``child_frame_id``, zero twist; covariances zero)."""
     T = validate_pose(world_T_cam)
     q = rotmat_to_quat(T[:3, :3])
     pose = ts.types["geometry_msgs/msg/Pose"](
@@ -154,7 +159,28 @@ def make_pose_msg(ts: Typestore, world_T_cam: np.ndarray, stamp_ns: int, frame_i
         orientation=ts.types["geometry_msgs/msg/Quaternion"](
             x=float(q[0]), y=float(q[1]), z=float(q[2]), w=float(q[3])),
     )
-    return ts.types["geometry_msgs/msg/PoseStamped"](header=make_header(ts, stamp_ns, frame_id), pose=pose)
+    header = make_header(ts, stamp_ns, frame_id)
+    if pose_type == "PoseStamped":
+        return ts.types["geometry_msgs/msg/PoseStamped"](header=header, pose=pose)
+    if pose_type not in POSE_TYPES:
+        raise InputError(f"pose_type must be one of {POSE_TYPES}, got {pose_type!r}")
+    with_cov = ts.types["geometry_msgs/msg/PoseWithCovariance"](pose=pose, covariance=np.zeros(36))
+    if pose_type == "PoseWithCovarianceStamped":
+        return ts.types["geometry_msgs/msg/PoseWithCovarianceStamped"](header=header, pose=with_cov)
+    vec = ts.types["geometry_msgs/msg/Vector3"]
+    twist = ts.types["geometry_msgs/msg/TwistWithCovariance"](
+        twist=ts.types["geometry_msgs/msg/Twist"](linear=vec(x=0.0, y=0.0, z=0.0), angular=vec(x=0.0, y=0.0, z=0.0)),
+        covariance=np.zeros(36))
+    return ts.types["nav_msgs/msg/Odometry"](header=header, child_frame_id=child_frame_id, pose=with_cov,
+                                             twist=twist)
+
+
+def make_compressed_image_msg(ts: Typestore, image_hw3: np.ndarray, stamp_ns: int, frame_id: str,
+                              fmt: str = "jpeg") -> Any:
+    """sensor_msgs/CompressedImage (jpeg or png, as image_transport's compressed plugin) of an RGB image."""
+    data = np.frombuffer(encode_rgb(image_hw3, fmt), dtype=np.uint8)
+    return ts.types["sensor_msgs/msg/CompressedImage"](header=make_header(ts, stamp_ns, frame_id),
+                                                       format=f"rgb8; {fmt} compressed bgr8", data=data)
 
 
 def pack_rgb_float(rgb_n3: np.ndarray) -> np.ndarray:
@@ -238,8 +264,10 @@ def intrinsics_from_msg(msg: Any) -> np.ndarray:
 
 
 def pose_from_msg(msg: Any) -> np.ndarray:
-    """geometry_msgs/PoseStamped (or Pose) -> (4, 4) float64 transform."""
+    """geometry_msgs/PoseStamped, PoseWithCovarianceStamped, nav_msgs/Odometry (or Pose) -> (4, 4) float64."""
     pose = getattr(msg, "pose", msg)
+    while hasattr(pose, "pose"):  # PoseWithCovariance -> Pose
+        pose = pose.pose
     o, p = pose.orientation, pose.position
     T = np.eye(4)
     T[:3, :3] = quat_to_rotmat(np.array([o.x, o.y, o.z, o.w]))
@@ -413,12 +441,28 @@ class BagWriter:
         self.write(topic, make_string_msg(self.ts, text), stamp_ns, latched=True)
 
     def write_frame(self, frame: Frame, *, prefix: str = "/camera", world_frame: str = "world",
-                    with_depth: bool = True) -> None:
-        """Write one Frame: image_raw, camera_info, pose (and depth_gt) under ``prefix``."""
+                    with_depth: bool = True, image_format: str = "raw", pose_type: str = "PoseStamped",
+                    body_T_cam: np.ndarray | None = None) -> None:
+        """Write one Frame: image, camera_info, pose (and depth_gt) under ``prefix``.
+
+        Args:
+            image_format: "raw" (``image_raw``, rgb8) or "jpeg" / "png" (``image_raw/compressed``,
+                sensor_msgs/CompressedImage, the topic image_transport's compressed plugin uses).
+            pose_type: message type of ``pose`` (see :data:`POSE_TYPES`).
+            body_T_cam: (4, 4) body -> camera optical frame; the pose written is then
+                ``world_T_body = world_T_cam @ inv(body_T_cam)`` (None: the optical frame's pose).
+        """
         stamp = frame.stamp_ns
-        self.write_image(f"{prefix}/image_raw", frame.image, stamp, frame.frame_id)
+        if image_format == "raw":
+            self.write_image(f"{prefix}/image_raw", frame.image, stamp, frame.frame_id)
+        elif image_format in FORMATS:
+            self.write(f"{prefix}/image_raw/compressed",
+                       make_compressed_image_msg(self.ts, frame.image, stamp, frame.frame_id, image_format), stamp)
+        else:
+            raise InputError(f"image_format must be raw, jpeg or png, got {image_format!r}")
         self.write_camera_info(f"{prefix}/camera_info", frame.K, frame.hw, stamp, frame.frame_id)
-        self.write_pose(f"{prefix}/pose", frame.world_T_cam, stamp, world_frame)
+        pose = frame.world_T_cam if body_T_cam is None else frame.world_T_cam @ invert_pose(validate_pose(body_T_cam))
+        self.write(f"{prefix}/pose", make_pose_msg(self.ts, pose, stamp, world_frame, pose_type), stamp)
         if with_depth and frame.depth_gt is not None:
             depth = np.asarray(frame.depth_gt, dtype=np.float32).copy()
             depth[~(depth > 0)] = np.nan  # REP 118: NaN marks invalid (0 and NaN in Frame.depth_gt)
@@ -609,12 +653,16 @@ def read_frames(path: str | Path, prefix: str = "/camera", *, with_depth: bool =
         Frames sorted by stamp (image (H, W, 3) uint8, K (3, 3), world_T_cam (4, 4)).
     """
     p = Path(path)
-    names = {f"{prefix}/{n}": n for n in ("image_raw", "camera_info", "pose", "depth_gt")}
     available = read_bag_info(p).topics
+    image_topic = f"{prefix}/image_raw"
+    if image_topic not in available and f"{image_topic}/compressed" in available:
+        image_topic += "/compressed"
+    names = {f"{prefix}/{n}": n for n in ("camera_info", "pose", "depth_gt")}
+    names[image_topic] = "image_raw"
     wanted = [t for t, n in names.items() if t in available and (with_depth or n != "depth_gt")]
-    for required in ("image_raw", "camera_info", "pose"):
-        if f"{prefix}/{required}" not in available:
-            raise BagError(f"bag {p} lacks {prefix}/{required}; it has {sorted(available)}")
+    for topic in (image_topic, f"{prefix}/camera_info", f"{prefix}/pose"):
+        if topic not in available:
+            raise BagError(f"bag {p} lacks {topic}; it has {sorted(available)}")
     by_stamp: dict[str, dict[int, Any]] = {n: {} for n in names.values()}
     for m in iter_bag_messages(p, wanted):
         by_stamp[names[m.topic]][stamp_to_ns(m.msg.header.stamp)] = m.msg
@@ -625,8 +673,9 @@ def read_frames(path: str | Path, prefix: str = "/camera", *, with_depth: bool =
             LOG.warning("image at %d ns has no camera_info/pose with the same stamp; skipped", stamp)
             continue
         depth_msg = by_stamp["depth_gt"].get(stamp)
+        image = decode_rgb(img_msg.data, img_msg.format) if hasattr(img_msg, "format") else image_from_msg(img_msg)
         frames.append(Frame(
-            image=image_from_msg(img_msg), K=intrinsics_from_msg(info), world_T_cam=pose_from_msg(pose),
+            image=image, K=intrinsics_from_msg(info), world_T_cam=pose_from_msg(pose),
             stamp_ns=stamp, frame_id=img_msg.header.frame_id, name=f"{len(frames):08d}",
             depth_gt=image_from_msg(depth_msg) if depth_msg is not None else None,
         ))
@@ -635,13 +684,15 @@ def read_frames(path: str | Path, prefix: str = "/camera", *, with_depth: bool =
 
 def write_sequence(path: str | Path, frames: Sequence[Frame], info: dict[str, Any] | None = None, *,
                    prefix: str = "/camera", world_frame: str = "world", overwrite: bool = False,
-                   compress: bool = False) -> Path:
+                   compress: bool = False, image_format: str = "raw", pose_type: str = "PoseStamped",
+                   body_T_cam: np.ndarray | None = None) -> Path:
     """Write Frames (and optional sequence info) as a bag; return the bag directory.
 
     Topics: ``{prefix}/image_raw`` (rgb8), ``{prefix}/camera_info``, ``{prefix}/pose``
     (PoseStamped of the optical frame in ``world_frame``), ``{prefix}/depth_gt`` (32FC1, NaN
     invalid) for frames that carry depth, and :data:`INFO_TOPIC` when ``info`` is given. Header
     stamps and log times are the frames' ``stamp_ns``. ``compress``: zstd MCAP chunks.
+    ``image_format``, ``pose_type``, ``body_T_cam``: see :meth:`BagWriter.write_frame`.
     """
     if not frames:
         raise InputError("write_sequence needs at least one frame")
@@ -652,5 +703,6 @@ def write_sequence(path: str | Path, frames: Sequence[Frame], info: dict[str, An
         if info is not None:
             bag.write_sequence_info(info, stamps[0])
         for frame in frames:
-            bag.write_frame(frame, prefix=prefix, world_frame=world_frame)
+            bag.write_frame(frame, prefix=prefix, world_frame=world_frame, image_format=image_format,
+                            pose_type=pose_type, body_T_cam=body_T_cam)
     return Path(path)

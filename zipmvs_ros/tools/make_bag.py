@@ -7,9 +7,11 @@ Example::
 
 Topics (header.frame_id "camera_optical_frame" unless told otherwise):
 
-* ``/camera/image_raw``   sensor_msgs/Image rgb8
+* ``/camera/image_raw``   sensor_msgs/Image rgb8, or with ``--compressed [jpeg|png]``
+  ``/camera/image_raw/compressed`` sensor_msgs/CompressedImage (as image_transport records it)
 * ``/camera/camera_info`` sensor_msgs/CameraInfo (plumb_bob, zero distortion)
-* ``/camera/pose``        geometry_msgs/PoseStamped, world_T_camera-optical, frame_id "world"
+* ``/camera/pose``        geometry_msgs/PoseStamped (``--pose-type`` PoseWithCovarianceStamped or
+  Odometry), world_T_camera-optical, or world_T_body with ``--body-T-camera``, frame_id "world"
 * ``/camera/depth_gt``    sensor_msgs/Image 32FC1 metres, NaN invalid
 * ``/zipmvs/info``        std_msgs/String JSON (latched): depth_min, depth_max, generator settings,
   also in metadata.yaml ``custom_data`` (see :mod:`zipmvs_ros.data.bags`).
@@ -23,6 +25,7 @@ import logging
 import sys
 from pathlib import Path
 
+from zipmvs_ros.data.bags import POSE_TYPES
 from zipmvs_ros.errors import ZipMVSError
 
 LOG = logging.getLogger(__name__)
@@ -60,6 +63,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frame-id", default="camera_optical_frame", help="header.frame_id of camera topics")
     p.add_argument("--no-depth", action="store_true", help="omit /camera/depth_gt")
     p.add_argument("--compress", action="store_true", help="zstd-compress the MCAP chunks")
+    p.add_argument("--compressed", nargs="?", const="jpeg", default=None, choices=("jpeg", "png"),
+                   help="write images as sensor_msgs/CompressedImage on /camera/image_raw/compressed "
+                        "(default format jpeg)")
+    p.add_argument("--pose-type", choices=POSE_TYPES, default="PoseStamped", help="pose message type")
+    p.add_argument("--body-T-camera", type=float, nargs=7, default=None, metavar=("X", "Y", "Z", "QX", "QY", "QZ", "QW"),
+                   help="camera optical frame in the body frame: the pose topic then carries world_T_body")
     p.add_argument("--overwrite", action="store_true", help="replace an existing bag directory")
     return p
 
@@ -80,6 +89,7 @@ def main(argv: list[str] | None = None) -> int:
     except ImportError as err:
         print(f"error: the synthetic scene generator is not available ({err})", file=sys.stderr)
         return 2
+    from zipmvs_ros.core.poses import extrinsic_from_params
     from zipmvs_ros.data.bags import write_sequence
 
     try:
@@ -95,8 +105,14 @@ def main(argv: list[str] | None = None) -> int:
             "depth_min": float(depth_min), "depth_max": float(depth_max), "family": args.family,
             "motion": motion, "seed": args.seed, "frames": len(frames), "hz": args.hz,
             "size": list(args.size), "generator": "zipmvs-make-bag",
+            "image_format": args.compressed or "raw", "pose_type": args.pose_type,
         }
-        out = write_sequence(args.out, frames, info, overwrite=args.overwrite, compress=args.compress)
+        body_T_cam = None
+        if args.body_T_camera is not None:
+            body_T_cam = extrinsic_from_params(args.body_T_camera[:3], args.body_T_camera[3:])
+            info["body_T_camera"] = list(args.body_T_camera)
+        out = write_sequence(args.out, frames, info, overwrite=args.overwrite, compress=args.compress,
+                             image_format=args.compressed or "raw", pose_type=args.pose_type, body_T_cam=body_T_cam)
     except ZipMVSError as err:
         print(f"error: {err}", file=sys.stderr)
         return 1
