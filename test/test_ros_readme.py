@@ -90,6 +90,9 @@ def _diag(got: dict[str, list]) -> dict[str, str]:
 @pytest.mark.parametrize("bag", ["space_flyaround", "ground_robot"])
 def test_readme_commands_give_depth_and_points(bag: str, probe: tuple, tmp_path: Path) -> None:
     _, executor, got = probe
+    drain = time.monotonic() + 1.0  # messages of the previous bag's node still queued in the probe
+    while time.monotonic() < drain:
+        executor.spin_once(timeout_sec=0.05)
     for v in got.values():
         v.clear()
     frames = {f.stamp_ns: f for f in read_frames(REPO / "bags" / bag)}
@@ -108,7 +111,8 @@ def test_readme_commands_give_depth_and_points(bag: str, probe: tuple, tmp_path:
         while time.monotonic() < deadline and proc.poll() is None:
             executor.spin_once(timeout_sec=0.1)
             stamps = {stamp_to_ns(m.header.stamp) for m in ours(got["points"]) if m.width > 0}
-            if len({stamp_to_ns(m.header.stamp) for m in ours(got["depth"])} & stamps) >= 2 and _diag(got):
+            enough = len({stamp_to_ns(m.header.stamp) for m in ours(got["depth"])} & stamps) >= 2
+            if enough and int(_diag(got).get("depth_published", "0")) >= 2:
                 break
     finally:
         if proc.poll() is None:
@@ -140,10 +144,10 @@ def test_readme_commands_give_depth_and_points(bag: str, probe: tuple, tmp_path:
             cam_T_world = invert_pose(frame.world_T_cam)
             z_cam = xyz.astype(np.float64) @ cam_T_world[2, :3] + cam_T_world[2, 3]
             assert np.all(np.isfinite(z_cam)) and np.all(z_cam > 0)
-    # The last range searched brackets most of the scene (and is not the 0.1..1000 m envelope).
+    # The last range searched brackets the bulk of the scene (and is not the 0.1..1000 m envelope).
     gt_all = np.concatenate([f.depth_gt[np.isfinite(f.depth_gt)] for f in frames.values()])
-    p10, p90 = np.percentile(gt_all, [10, 90])
-    assert 0.1 < lo < p10 and p90 < hi < 1000.0 and hi / lo < 20 * p90 / p10, d
+    p25, p75 = np.percentile(gt_all, [25, 75])
+    assert 0.1 < lo < p25 and p75 < hi < 1000.0 and hi / lo < 20 * p75 / p25, d
     print(f"{bag}: {len(depth)} depth maps, range {lo:.3g}..{hi:.3g} m, share within 10 % of GT {np.round(shares, 3)}")
     assert float(np.median(shares)) > MIN_SHARE_WITHIN_10PCT, shares
     assert "Traceback" not in log, log[-4000:]

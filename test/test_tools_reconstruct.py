@@ -129,7 +129,9 @@ def test_bag_input_and_result_mcap(scene: dict, tmp_path: Path, capsys: pytest.C
 def test_bag_without_depth_range(scene: dict, tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
     out = tmp_path / "out"
     assert reconstruct.main([str(scene["plain"]), "--out", str(out), *FAST]) == 1
-    assert "--depth-min and --depth-max" in caplog.text and not out.exists()
+    # 64x80 images hold too few features to triangulate a range: refused with the options to pass.
+    assert "cannot estimate the depth range" in caplog.text and "--depth-min and --depth-max" in caplog.text
+    assert not out.exists()
     lo, hi = scene["range"]
     args = [str(scene["plain"]), "--out", str(out), "--depth-min", str(lo), "--depth-max", str(hi), *FAST]
     assert reconstruct.main(args) == 0

@@ -45,6 +45,7 @@ from zipmvs_ros.core.fusion import DepthView, FusionConfig, FusionResult, fuse_d
 from zipmvs_ros.core.keyframes import pair_scores
 from zipmvs_ros.core.pipeline import DepthResult
 from zipmvs_ros.core.preview import compose_preview, save_png
+from zipmvs_ros.core.range_from_features import FeatureRangeConfig, estimate_frame_ranges
 from zipmvs_ros.data.ply import write_ply
 
 LOG = logging.getLogger(__name__)
@@ -207,6 +208,32 @@ def rank_sources(frames: Sequence[Frame], depth_ranges: Sequence[tuple[float, fl
                         frames[i].name)
             lst.extend(sorted((j for j in range(n) if j != i), key=lambda j: (abs(j - i), j)))
     return ranked
+
+
+def estimate_depth_ranges(frames: Sequence[Frame], config: FeatureRangeConfig | None = None,
+                          neighbours: int = 4) -> list[tuple[float, float]]:
+    """Depth range of every frame of a recording that carries none (e.g. a real robot's bag).
+
+    Features of each frame are triangulated against its ``neighbours`` nearest frames on each side
+    with the known poses (:func:`zipmvs_ros.core.range_from_features.estimate_frame_ranges`; no
+    network). A frame with too few points gets the range spanning all the others.
+
+    Raises:
+        InputError: no frame gave enough points (textureless images or no camera motion).
+    """
+    found = estimate_frame_ranges(frames, config, neighbours)
+    good = [r for r in found if r is not None]
+    if not good:
+        raise InputError("cannot estimate the depth range: no frame has enough features triangulated with "
+                         "its neighbours (textureless images or no camera motion); pass --depth-min and "
+                         "--depth-max")
+    span = (min(r.depth_min for r in good), max(r.depth_max for r in good))
+    if len(good) < len(found):
+        LOG.warning("%d of %d frames gave too few triangulated features; they use %.4g..%.4g",
+                    len(found) - len(good), len(found), *span)
+    LOG.info("depth ranges from triangulated features: %.4g..%.4g over %d frames (median %d points)",
+             *span, len(found), int(np.median([r.points for r in good])))
+    return [(r.depth_min, r.depth_max) if r is not None else span for r in found]
 
 
 def select_references(frames: Sequence[Frame], references: Sequence[str] | None) -> list[int]:

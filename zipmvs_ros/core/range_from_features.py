@@ -11,8 +11,12 @@ For a reference frame and some source frames whose poses are known:
    of both cameras, reprojects within ``max_reprojection_px`` in both, and the two rays meet at an
    angle of at least ``min_parallax_deg`` (smaller angles give depths dominated by noise).
 4. The depths of the counted points along the reference optical axis give the range: the
-   ``low_percentile`` and ``high_percentile`` divided / multiplied by ``1 + margin``, and the
-   median as the scene depth. Fewer than ``min_points`` points: no estimate (None).
+   ``low_percentile`` divided by ``1 + margin`` and the ``high_percentile`` multiplied by
+   ``1 + 2 * margin``, and the median as the scene depth. Fewer than ``min_points`` points: no
+   estimate (None). The far side gets twice the margin because far points are the ones the
+   parallax test removes most (they sit near the focus of expansion of a forward-moving camera),
+   and because widening it is cheap: the network's hypotheses are spread in inverse depth, where
+   doubling ``d_max`` adds only ``1 / (2 d_max)``.
 
 Works the same whatever the network's weights; it fails only on textureless images or when the
 poses have no baseline.
@@ -45,7 +49,7 @@ class FeatureRangeConfig:
         min_parallax_deg: smallest angle between the two rays of a point (degrees, > 0).
         min_points: fewest counted points that give an estimate (>= 3).
         low_percentile, high_percentile: percentiles of the point depths that bound the range.
-        margin: relative widening of the percentiles, >= 0.
+        margin: relative widening of the percentiles (near ``1 + margin``, far ``1 + 2 margin``), >= 0.
     """
 
     max_features: int = 1000
@@ -208,7 +212,8 @@ def range_from_depths(depths: np.ndarray, config: FeatureRangeConfig) -> Feature
     if d.size < config.min_points:
         return None
     lo, med, hi = np.percentile(d, [config.low_percentile, 50.0, config.high_percentile])
-    return FeatureRange(float(lo / (1.0 + config.margin)), float(hi * (1.0 + config.margin)), float(med), int(d.size))
+    return FeatureRange(float(lo / (1.0 + config.margin)), float(hi * (1.0 + 2.0 * config.margin)), float(med),
+                        int(d.size))
 
 
 class FeatureCache:

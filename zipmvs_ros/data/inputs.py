@@ -18,12 +18,15 @@ TransformStamped.
 
 The depth range comes, in this order, from the ``depth_min`` / ``depth_max`` arguments, the
 bag's sequence information (:func:`zipmvs_ros.data.bags.read_sequence_info`) or the MVSNet
-camera files; a bag with none of these is refused with a message naming the options to pass.
+camera files; for a bag with none of these (a real robot's bag) a ``range_estimator`` callback
+finds them from the frames (the offline pipeline triangulates features), else it is refused with a
+message naming the options to pass. A CompressedImage that does not decode is skipped with a warning.
 """
 from __future__ import annotations
 
 import enum
 import logging
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -57,6 +60,8 @@ POSE_TYPES = (
     "geometry_msgs/msg/TransformStamped",
 )
 DEPTH_TYPE = "sensor_msgs/msg/Image"
+#: Finds per-frame (d_min, d_max) for a bag that records no depth range.
+RangeEstimator = Callable[[list[Frame]], list[tuple[float, float]]]
 
 
 class InputKind(str, enum.Enum):
@@ -279,7 +284,8 @@ def _bag_depth_range(path: Path, topics: BagTopics) -> tuple[float, float] | Non
 
 def load_bag_input(path: str | Path, topics: BagTopics = BagTopics(), depth_min: float | None = None,
                    depth_max: float | None = None, stride: int = 1, max_frames: int | None = None,
-                   pose_tolerance_ns: int = 200_000_000, with_depth: bool = True) -> SceneInput:
+                   pose_tolerance_ns: int = 200_000_000, with_depth: bool = True,
+                   range_estimator: RangeEstimator | None = None) -> SceneInput:
     """Load the posed images of a rosbag2 bag directory or bare .mcap file.
 
     Args:
@@ -291,6 +297,8 @@ def load_bag_input(path: str | Path, topics: BagTopics = BagTopics(), depth_min:
         max_frames: stop after this many frames (None: all).
         pose_tolerance_ns: largest gap between two pose samples that is interpolated (>= 0).
         with_depth: attach ground-truth depth from ``topics.depth_gt`` when the bag has it.
+        range_estimator: finds the depth ranges from the frames when neither the options nor the
+            bag give one (None: such a bag is refused).
 
     Returns:
         A :class:`SceneInput` with frames named ``00000000``, ``00000001``, ... in stamp order.
@@ -318,6 +326,8 @@ def load_bag_input(path: str | Path, topics: BagTopics = BagTopics(), depth_min:
         drange, origin = user_range, "options"
     elif bag_range is not None:
         drange, origin = bag_range, f"bag sequence info ({topics.info})"
+    elif range_estimator is not None:
+        drange, origin = None, "estimated from the images (triangulated features)"
     else:
         raise InputError(f"bag {p} carries no depth range (no {topics.info} sequence info); pass "
                          "--depth-min and --depth-max in the bag's units (metres), e.g. the nearest and "
@@ -360,7 +370,14 @@ def load_bag_input(path: str | Path, topics: BagTopics = BagTopics(), depth_min:
             continue
         k = int(np.searchsorted(info_stamps, stamp, side="right")) - 1
         cam = camera_model(infos[max(k, 0)][1])
-        rgb, K = undistorters.get(cam)(decode_image(msg, msgtype))
+        try:
+            decoded = decode_image(msg, msgtype)
+        except InputError as err:
+            if not msgtype.endswith("CompressedImage"):
+                raise
+            LOG.warning("image at %d ns on %s skipped: %s", stamp, topics.image, err)
+            continue
+        rgb, K = undistorters.get(cam)(decoded)
         depth = None
         if depth_topic is not None and stamp in depths:
             depth = image_from_msg(depths[stamp])
@@ -381,13 +398,15 @@ def load_bag_input(path: str | Path, topics: BagTopics = BagTopics(), depth_min:
                     topics.pose, sorted(world_frames))
     world = next((f for f in sorted(world_frames) if f), "world")
     kind = InputKind.BAG if (p / "metadata.yaml").is_file() or p.name == "metadata.yaml" else InputKind.MCAP
-    return SceneInput(path=p, kind=kind, frames=frames, depth_ranges=[drange] * len(frames), pairs=None,
+    ranges = [drange] * len(frames) if drange is not None else range_estimator(frames)  # type: ignore[misc]
+    return SceneInput(path=p, kind=kind, frames=frames, depth_ranges=ranges, pairs=None,
                       world_frame=world, depth_range_origin=origin)
 
 
 def load_input(path: str | Path, topics: BagTopics = BagTopics(), depth_min: float | None = None,
                depth_max: float | None = None, stride: int = 1, max_frames: int | None = None,
-               pose_tolerance_ns: int = 200_000_000, with_depth: bool = True) -> SceneInput:
+               pose_tolerance_ns: int = 200_000_000, with_depth: bool = True,
+               range_estimator: RangeEstimator | None = None) -> SceneInput:
     """Detect the kind of ``path`` and load it (see :func:`load_bag_input`, :func:`load_mvsnet_input`)."""
     kind = detect_input_kind(path)
     if kind is InputKind.MVSNET:
@@ -398,7 +417,8 @@ def load_input(path: str | Path, topics: BagTopics = BagTopics(), depth_min: flo
             keep = list(range(0, len(scene.frames), stride))[: max_frames or None]
             scene = subset(scene, keep)
         return scene
-    return load_bag_input(path, topics, depth_min, depth_max, stride, max_frames, pose_tolerance_ns, with_depth)
+    return load_bag_input(path, topics, depth_min, depth_max, stride, max_frames, pose_tolerance_ns, with_depth,
+                          range_estimator)
 
 
 def subset(scene: SceneInput, keep: list[int]) -> SceneInput:

@@ -102,7 +102,7 @@ SPECS: tuple[ParamSpec, ...] = (
     ParamSpec("depth.features.min_parallax_deg", 0.5, "auto mode: smallest ray angle of a triangulated point "
               "(deg)", low=0.01, high=45.0),
     ParamSpec("depth.features.margin", 0.5, "auto mode: the 2nd / 98th percentile of the point depths are "
-              "divided / multiplied by 1 + margin", low=0.0, high=10.0),
+              "divided by 1 + margin / multiplied by 1 + 2 margin", low=0.0, high=10.0),
     ParamSpec("model.weights", "", "checkpoint path; empty: the shipped weights"),
     ParamSpec("model.device", "cpu", "torch device, e.g. cpu, cuda, cuda:1"),
     ParamSpec("model.dtype", "fp32", "fp32, or fp16 / bf16 on CUDA", choices=("fp32", "fp16", "bf16")),

@@ -96,14 +96,17 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--no-normals", action="store_true", help="do not write normals to fused.ply")
 
     g = p.add_argument_group("bag input")
-    g.add_argument("--image-topic", default="/camera/image_raw", help="sensor_msgs/Image or CompressedImage")
+    g.add_argument("--image-topic", default="/camera/image_raw",
+                   help="sensor_msgs/Image or CompressedImage; when the bag lacks it but has <topic>/compressed "
+                        "(image_transport), that is used")
     g.add_argument("--camera-info-topic", default="/camera/camera_info", help="sensor_msgs/CameraInfo")
     g.add_argument("--pose-topic", default="/camera/pose",
                    help="pose of the camera optical frame: PoseStamped, PoseWithCovarianceStamped, Odometry "
                         "or TransformStamped")
     g.add_argument("--depth-gt-topic", default="/camera/depth_gt", help="optional ground-truth depth (32FC1)")
     g.add_argument("--depth-min", type=_positive_float, default=None,
-                   help="nearest scene depth (needed when the bag has no /zipmvs/info)")
+                   help="nearest scene depth; default: the bag's /zipmvs/info, else estimated by triangulating "
+                        "image features with the poses")
     g.add_argument("--depth-max", type=_positive_float, default=None, help="farthest scene depth")
     g.add_argument("--pose-tolerance", type=_positive_float, default=0.2,
                    help="largest gap between pose samples that is interpolated (seconds)")
@@ -144,6 +147,20 @@ def _inference_hw(args: argparse.Namespace) -> tuple[int, int] | None:
     return int(args.height), int(args.width)
 
 
+def _image_topic(path: Path, topic: str) -> str:
+    """``topic``, or ``topic/compressed`` when a bag has only that (as ``ros2 bag record`` of image_transport)."""
+    from zipmvs_ros.data.bags import read_bag_info
+    from zipmvs_ros.data.inputs import InputKind, detect_input_kind
+
+    if detect_input_kind(path) is InputKind.MVSNET:
+        return topic
+    have = read_bag_info(path).topics
+    if topic not in have and f"{topic}/compressed" in have:
+        LOG.info("bag has no %s; reading %s/compressed", topic, topic)
+        return f"{topic}/compressed"
+    return topic
+
+
 def _weights_info(path: Path | None) -> dict[str, Any]:
     from zipmvs_ros.model.checkpoint import default_weights_path, read_checkpoint
 
@@ -178,9 +195,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 
 def _run(args: argparse.Namespace) -> dict[str, Any]:
     from zipmvs_ros.core.fusion import FusionConfig
-    from zipmvs_ros.offline import (OfflineConfig, ResultDir, estimate_views, fuse_views, rank_sources,
-                                         select_references, summary_dict, write_cloud, write_summary,
-                                         write_view_files)
+    from zipmvs_ros.offline import (OfflineConfig, ResultDir, estimate_depth_ranges, estimate_views, fuse_views,
+                                    rank_sources, select_references, summary_dict, write_cloud, write_summary,
+                                    write_view_files)
     from zipmvs_ros.core.pipeline import DepthEstimator
     from zipmvs_ros.data.inputs import BagTopics, InputKind, load_input
     from zipmvs_ros.data.result_bag import ResultView, write_result_mcap
@@ -192,10 +209,11 @@ def _run(args: argparse.Namespace) -> dict[str, Any]:
     fusion = FusionConfig(conf_threshold=args.conf_threshold, geo_pixel=args.geo_pixel, geo_depth=args.geo_depth,
                           min_consistent=args.min_consistent)
     out = ResultDir(args.out, overwrite=args.overwrite)  # refuses an earlier result before any work
-    topics = BagTopics(image=args.image_topic, camera_info=args.camera_info_topic, pose=args.pose_topic,
-                       depth_gt=args.depth_gt_topic)
+    topics = BagTopics(image=_image_topic(args.input, args.image_topic), camera_info=args.camera_info_topic,
+                       pose=args.pose_topic, depth_gt=args.depth_gt_topic)
     scene = load_input(args.input, topics, args.depth_min, args.depth_max, stride=args.stride,
-                       max_frames=args.max_frames, pose_tolerance_ns=int(round(args.pose_tolerance * 1e9)))
+                       max_frames=args.max_frames, pose_tolerance_ns=int(round(args.pose_tolerance * 1e9)),
+                       range_estimator=estimate_depth_ranges)
     config = OfflineConfig(num_views=args.num_views, references=parse_view_ids(args.views, scene.names),
                            fusion=fusion, fusion_sources=args.fusion_sources, voxel=args.voxel,
                            memory=args.memory, normals=not args.no_normals, min_intensity=args.min_intensity)
