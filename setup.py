@@ -29,6 +29,8 @@ setup(
         # Training data: scikit-image ships real photographs used as textures; tqdm draws progress.
         "train": ["scikit-image>=0.22", "tqdm>=4.60"],
         "test": ["pytest>=7", "plyfile>=1.0", "mcap-ros2-support>=0.5"],
+        # ONNX export (torch's exporter needs onnxscript) and the onnxruntime backend.
+        "onnx": ["onnx>=1.17", "onnxscript>=0.5", "onnxruntime>=1.20"],
     },
     zip_safe=True,
     maintainer="zipmvs_ros team",
@@ -39,6 +41,7 @@ setup(
         "console_scripts": [
             "zipmvs-demo = zipmvs_ros.tools.demo:main",
             "zipmvs-bench = zipmvs_ros.tools.bench:main",
+            "zipmvs-export = zipmvs_ros.tools.export:main",
             "zipmvs-bench-node = zipmvs_ros.tools.bench_node:main",
             "zipmvs-train = zipmvs_ros.tools.train:main",
             "zipmvs-gpu-suite = zipmvs_ros.tools.gpu_suite:main",

@@ -48,9 +48,10 @@ class MemoryCoefficients:
         return self.a * pixels + self.b * pixels * (n_views - 1) + self.c
 
 
-def calibration_key(device: str | torch.device, dtype: str, source_features: str) -> str:
-    """Key of a coefficient set, e.g. 'cpu/fp32/cache'."""
-    return f"{torch.device(device).type}/{dtype}/{source_features}"
+def calibration_key(device: str | torch.device, dtype: str, source_features: str, backend: str = "torch") -> str:
+    """Key of a coefficient set, e.g. 'cpu/fp32/cache' (torch) or 'cpu/fp32/cache/onnxruntime'."""
+    key = f"{torch.device(device).type}/{dtype}/{source_features}"
+    return key if backend == "torch" else f"{key}/{backend}"
 
 
 def fit_coefficients(samples: Sequence[tuple[int, int, int, float]]) -> MemoryCoefficients:

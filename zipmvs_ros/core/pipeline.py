@@ -20,8 +20,10 @@ from zipmvs_ros.errors import ConfigError, InputError, MemoryBudgetError
 from zipmvs_ros.core.frame import Frame
 from zipmvs_ros.core.memory import MemoryCoefficients, MemoryPlanner, calibrate, calibration_key, load_shipped_coefficients
 from zipmvs_ros.core.memory_probe import measure_peak
+from zipmvs_ros.core.onnx_backend import BACKENDS, OnnxRuntimeNetwork, measure_rss_peak_mb, read_sidecar
 from zipmvs_ros.model.bn_folding import fold_batchnorm
 from zipmvs_ros.model.checkpoint import load_model
+from zipmvs_ros.model.export import ExportSpec
 from zipmvs_ros.model.inference import DTYPES, predict
 from zipmvs_ros.model.zipmvs import ZipMVS
 
@@ -81,7 +83,12 @@ class DepthEstimator:
         max_dim: cap of the long side when the planner chooses (None: the image's size).
         coefficients: memory model; None loads the shipped calibration for this device, or
             measures one when ``calibrate_if_missing`` (e.g. on a CUDA device).
-        measure_memory: also measure each call's peak (CUDA cheap; CPU runs the profiler).
+        measure_memory: also measure each call's peak (CUDA cheap; CPU runs the profiler;
+            onnxruntime: the process's resident-memory growth).
+        backend: "torch" (eager PyTorch) or "onnxruntime" (the exported graph).
+        onnx_path: onnxruntime only: a graph written by ``zipmvs-export`` (fixes the inference
+            size and view count); None exports the network in memory per (size, views).
+        threads: onnxruntime intra-op threads (0: torch's thread count).
     """
 
     def __init__(
@@ -95,7 +102,14 @@ class DepthEstimator:
         coefficients: MemoryCoefficients | None = None,
         calibrate_if_missing: bool = True,
         measure_memory: bool = False,
+        backend: str = "torch",
+        onnx_path: str | Path | None = None,
+        threads: int = 0,
     ) -> None:
+        if backend not in BACKENDS:
+            raise ConfigError(f"backend must be one of {BACKENDS}, got {backend!r}")
+        if backend == "onnxruntime" and dtype != "fp32":
+            raise ConfigError("backend onnxruntime runs the fp32 graph only")
         if dtype not in DTYPES:
             raise ConfigError(f"dtype must be one of {sorted(DTYPES)}, got {dtype!r}")
         self.device = torch.device(device)
@@ -111,11 +125,25 @@ class DepthEstimator:
         self.inference_hw = tuple(inference_hw) if inference_hw is not None else None
         self.max_dim = max_dim
         self.measure_memory = measure_memory
-        key = calibration_key(self.device, dtype, model.config.source_features)
+        self.backend = backend
+        self.threads = threads
+        self._sessions: dict[ExportSpec, OnnxRuntimeNetwork] = {}
+        self._fixed_spec: ExportSpec | None = None
+        if onnx_path is not None:
+            if backend != "onnxruntime":
+                raise ConfigError("onnx_path needs backend onnxruntime")
+            meta = read_sidecar(onnx_path)
+            if meta["config"] != model.config.to_dict():
+                raise ConfigError(f"{onnx_path} was exported from a network with another config than the model given")
+            self._fixed_spec = ExportSpec(**meta["spec"])
+            self._sessions[self._fixed_spec] = OnnxRuntimeNetwork.from_file(onnx_path, threads, self.device)
+            if self.inference_hw is None:
+                self.inference_hw = (self._fixed_spec.height, self._fixed_spec.width)
+        key = calibration_key(self.device, dtype, model.config.source_features, backend)
         if coefficients is None:
             coefficients = load_shipped_coefficients(key)
         if coefficients is None:
-            if not calibrate_if_missing:
+            if not calibrate_if_missing or backend != "torch":
                 raise ConfigError(f"no memory calibration for {key}; run zipmvs-bench --calibrate")
             coefficients, _ = calibrate(self.model, self.device, dtype)
         self.planner = MemoryPlanner(coefficients, max_memory_mb)
@@ -139,6 +167,17 @@ class DepthEstimator:
             return self.inference_hw  # type: ignore[return-value]
         return self.planner.plan(image_hw, n_views, self.max_dim)
 
+    def _session(self, hw: tuple[int, int], n_views: int) -> OnnxRuntimeNetwork:
+        spec = ExportSpec(int(hw[0]), int(hw[1]), n_views)
+        if self._fixed_spec is not None and spec != self._fixed_spec:
+            raise InputError(
+                f"the exported graph takes {self._fixed_spec.views} views at {self._fixed_spec.height}x"
+                f"{self._fixed_spec.width}, got {n_views} views at {hw[0]}x{hw[1]}"
+            )
+        if spec not in self._sessions:
+            self._sessions[spec] = OnnxRuntimeNetwork.from_model(self.model, spec, self.threads, self.device)
+        return self._sessions[spec]
+
     def estimate(self, ref: Frame, sources: Sequence[Frame], depth_min: float, depth_max: float) -> DepthResult:
         """Depth of ``ref`` from ``sources`` (best first) within [depth_min, depth_max]."""
         if not sources:
@@ -147,6 +186,8 @@ class DepthEstimator:
             raise InputError(f"need 0 < depth_min < depth_max, got {depth_min}, {depth_max}")
         frames = [ref, *sources]
         hw = self.plan(ref.hw, len(frames))
+        # The first call at a new size exports the graph (onnxruntime without onnx_path): not timed.
+        session = self._session(hw, len(frames)) if self.backend == "onnxruntime" else None
         t0 = time.perf_counter()
         arrays = [resize_frame(f, hw) for f in frames]
         images = torch.from_numpy(np.stack([a[0] for a in arrays]))[None]
@@ -156,11 +197,17 @@ class DepthEstimator:
         d_max = torch.tensor([depth_max], dtype=torch.float32)
 
         def run() -> tuple[np.ndarray, np.ndarray]:
-            out = predict(self.model, images, intrinsics, poses, d_min, d_max, self.dtype)
-            return out.depth[0, 0].cpu().numpy(), out.confidence[0, 0].cpu().numpy()
+            if session is not None:
+                depth, conf = session.run(images, intrinsics, poses, d_min, d_max)
+            else:
+                out = predict(self.model, images, intrinsics, poses, d_min, d_max, self.dtype)
+                depth, conf = out.depth, out.confidence
+            return depth[0, 0].cpu().numpy(), conf[0, 0].cpu().numpy()
 
         peak_mb = None
-        if self.measure_memory:
+        if self.measure_memory and self.backend == "onnxruntime":
+            (depth, conf), peak_mb = measure_rss_peak_mb(run)
+        elif self.measure_memory:
             (depth, conf), peak = measure_peak(run, self.device)
             peak_mb = peak.torch_mb
         else:
