@@ -178,6 +178,14 @@ class DepthEstimator:
             self._sessions[spec] = OnnxRuntimeNetwork.from_model(self.model, spec, self.threads, self.device)
         return self._sessions[spec]
 
+    def prepare(self, image_hw: tuple[int, int], n_views: int) -> tuple[int, int]:
+        """Plan the size for ``image_hw`` and ``n_views`` and, with onnxruntime, build its session
+        now (an in-memory export takes tens of seconds) instead of on the first frame."""
+        hw = self.plan(image_hw, n_views)
+        if self.backend == "onnxruntime":
+            self._session(hw, n_views)
+        return hw
+
     def estimate(self, ref: Frame, sources: Sequence[Frame], depth_min: float, depth_max: float) -> DepthResult:
         """Depth of ``ref`` from ``sources`` (best first) within [depth_min, depth_max]."""
         if not sources:

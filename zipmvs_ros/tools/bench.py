@@ -3,9 +3,13 @@
 Records one JSON object per (size, views, dtype): height, width, views, dtype, device,
 latency_s (median over --repeat runs after --warmup), latency_min_s/latency_max_s, peak_mb
 (CUDA: torch.cuda.max_memory_allocated; CPU: peak of torch's allocations, measured in a separate
-profiled run), rss_mb (CPU process RSS high-water mark), predicted_mb (the memory model).
+profiled run; onnxruntime: the process's resident-memory growth during a fresh session's first
+run), rss_mb (CPU process RSS high-water mark), predicted_mb (the memory model), backend, cpu
+(model name), torch_threads. With several backends a side-by-side table gives each one's
+latency relative to the first, measured in the same run.
 
     zipmvs-bench --sizes 512x640 --views 2,5,6 --repeat 5 --json out/bench.json
+    zipmvs-bench --sizes 512x640 --views 5 --backend torch,onnxruntime --pipeline
     zipmvs-bench --calibrate zipmvs_ros/core/memory_calibration.json   # refit the memory model
 """
 from __future__ import annotations
@@ -13,11 +17,13 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import platform
 import statistics
+import subprocess
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 import torch
@@ -33,10 +39,12 @@ from zipmvs_ros.core.memory import (
     relative_error,
 )
 from zipmvs_ros.core.memory_probe import measure_peak
+from zipmvs_ros.core.onnx_backend import BACKENDS, OnnxRuntimeNetwork, measure_rss_peak_mb
 from zipmvs_ros.core.pipeline import DepthEstimator
 from zipmvs_ros.model.bn_folding import fold_batchnorm
 from zipmvs_ros.model.checkpoint import load_model
 from zipmvs_ros.model.config import ZipMVSConfig
+from zipmvs_ros.model.export import ExportSpec
 from zipmvs_ros.model.inference import predict
 from zipmvs_ros.model.zipmvs import ZipMVS
 from zipmvs_ros.tools.cli_common import fail, parse_int_list, setup_logging
@@ -68,7 +76,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--weights", type=Path, default=None, help="checkpoint (default: shipped weights)")
     p.add_argument("--pipeline", action="store_true", help="time DepthEstimator.estimate on Frames (resize, copies) instead of the bare network")
     p.add_argument("--no-memory", action="store_true", help="skip the peak-memory run")
-    p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: default)")
+    p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: default); onnxruntime uses the same count")
+    p.add_argument("--backend", default="torch", help="comma list of torch, onnxruntime (the exported graph)")
     p.add_argument("--json", type=Path, default=None)
     p.add_argument("--calibrate", type=Path, default=None, help="fit the memory model on this device and write/merge it into this JSON")
     p.add_argument("--calib-sizes", type=parse_sizes, default=parse_sizes("256x320,512x640"), help="sizes measured by --calibrate")
@@ -106,17 +115,34 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
+def _callable(
+    model: ZipMVS, hw: tuple[int, int], views: int, dtype: str, device: torch.device, backend: str, pipeline: bool,
+    coefficients: MemoryCoefficients | None,
+) -> Callable[[], Any]:
+    """One forward of ``backend`` (onnxruntime: a fresh session, exported in memory)."""
+    if pipeline:
+        est = DepthEstimator(
+            model, device, dtype, inference_hw=hw, coefficients=coefficients or MemoryCoefficients(0, 0, 0), backend=backend
+        )
+        frames = synthetic_frames(hw, views)
+        est.prepare(hw, views)  # onnxruntime: export before timing
+        return lambda: est.estimate(frames[0], frames[1:], 1.0, 10.0)
+    inputs = synthetic_inputs(hw, views, device)
+    if backend == "onnxruntime":
+        net = OnnxRuntimeNetwork.from_model(model, ExportSpec(hw[0], hw[1], views), device=device)
+        return lambda: net.run(*inputs)
+    return lambda: predict(model, *inputs, dtype=dtype)
+
+
 def bench_one(
     model: ZipMVS, hw: tuple[int, int], views: int, dtype: str, device: torch.device, args: argparse.Namespace,
-    coefficients: MemoryCoefficients | None,
+    coefficients: MemoryCoefficients | None, backend: str = "torch",
 ) -> dict[str, Any]:
-    if args.pipeline:
-        est = DepthEstimator(model, device, dtype, inference_hw=hw, coefficients=coefficients or MemoryCoefficients(0, 0, 0))
-        frames = synthetic_frames(hw, views)
-        call = lambda: est.estimate(frames[0], frames[1:], 1.0, 10.0)  # noqa: E731
-    else:
-        inputs = synthetic_inputs(hw, views, device)
-        call = lambda: predict(model, *inputs, dtype=dtype)  # noqa: E731
+    call = _callable(model, hw, views, dtype, device, backend, args.pipeline, coefficients)
+    record: dict[str, Any] = {}
+    if backend == "onnxruntime" and not args.no_memory:
+        # onnxruntime keeps its arena after the first run: the first run's growth is the peak.
+        _, record["peak_mb"] = measure_rss_peak_mb(call)
     for _ in range(args.warmup):
         call()
     times = []
@@ -126,13 +152,13 @@ def bench_one(
         call()
         _sync(device)
         times.append(time.perf_counter() - t0)
-    record: dict[str, Any] = {
-        "height": hw[0], "width": hw[1], "views": views, "dtype": dtype, "device": str(device),
+    record.update({
+        "height": hw[0], "width": hw[1], "views": views, "dtype": dtype, "device": str(device), "backend": backend,
         "mode": "pipeline" if args.pipeline else "network", "source_features": model.config.source_features,
         "latency_s": statistics.median(times), "latency_min_s": min(times), "latency_max_s": max(times),
-        "repeat": args.repeat,
-    }
-    if not args.no_memory:
+        "repeat": args.repeat, "cpu": cpu_model_name(), "torch_threads": torch.get_num_threads(),
+    })
+    if backend == "torch" and not args.no_memory:
         _, peak = measure_peak(call, device)
         record["peak_mb"] = peak.torch_mb
         record["rss_mb"] = peak.rss_mb
@@ -143,40 +169,68 @@ def bench_one(
     return record
 
 
-def hardware(device: torch.device) -> str:
-    if device.type == "cuda":
-        return torch.cuda.get_device_name(device)
-    cpu = platform.processor() or platform.machine()
+def cpu_model_name() -> str:
+    """The CPU's model name (/proc/cpuinfo, else lscpu, else the platform string) and core count."""
+    name = ""
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
             if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
+                name = line.split(":", 1)[1].strip()
                 break
     except OSError:
         pass
-    return f"{cpu}, {torch.get_num_threads()} torch threads"
+    if not name:
+        try:
+            out = subprocess.run(["lscpu"], capture_output=True, text=True, timeout=10, check=False).stdout
+            name = next((ln.split(":", 1)[1].strip() for ln in out.splitlines() if ln.startswith("Model name")), "")
+        except (OSError, subprocess.SubprocessError):
+            pass
+    return f"{name or platform.processor() or platform.machine()}, {os.cpu_count()} cores"
+
+
+def hardware(device: torch.device) -> str:
+    if device.type == "cuda":
+        return torch.cuda.get_device_name(device)
+    return f"{cpu_model_name()}, {torch.get_num_threads()} torch threads"
 
 
 def markdown_table(records: list[dict[str, Any]]) -> str:
-    lines = ["| H x W | N | dtype | device | latency s (min-max) | peak MB | predicted MB |", "|---|---|---|---|---|---|---|"]
+    lines = [
+        "| H x W | N | dtype | device | backend | latency s (min-max) | vs first backend | peak MB | predicted MB |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    first: dict[tuple[Any, ...], float] = {}
     for r in records:
+        case = (r["height"], r["width"], r["views"], r["dtype"])
+        first.setdefault(case, r["latency_s"])
         peak = f"{r['peak_mb']:.1f}" if "peak_mb" in r else "-"
         pred = f"{r['predicted_mb']:.1f}" if "predicted_mb" in r else "-"
         lines.append(
-            f"| {r['height']}x{r['width']} | {r['views']} | {r['dtype']} | {r['device']} | "
-            f"{r['latency_s']:.3f} ({r['latency_min_s']:.3f}-{r['latency_max_s']:.3f}) | {peak} | {pred} |"
+            f"| {r['height']}x{r['width']} | {r['views']} | {r['dtype']} | {r['device']} | {r.get('backend', 'torch')} | "
+            f"{r['latency_s']:.3f} ({r['latency_min_s']:.3f}-{r['latency_max_s']:.3f}) | "
+            f"{r['latency_s'] / first[case]:.2f}x | {peak} | {pred} |"
         )
     return "\n".join(lines)
 
 
+def onnxruntime_forward_mb(model: ZipMVS, hw: tuple[int, int], views: int, device: torch.device) -> float:
+    """Resident-memory growth of a fresh onnxruntime session's first run (its arena's peak)."""
+    net = OnnxRuntimeNetwork.from_model(model, ExportSpec(hw[0], hw[1], views), device=device)
+    inputs = synthetic_inputs(hw, views, device)
+    return measure_rss_peak_mb(lambda: net.run(*inputs))[1]
+
+
 def run_calibration(
-    model: ZipMVS, device: torch.device, dtypes: list[str], out: Path, sizes: list[tuple[int, int]]
+    model: ZipMVS, device: torch.device, dtypes: list[str], out: Path, sizes: list[tuple[int, int]], backend: str = "torch"
 ) -> dict[str, Any]:
     table = json.loads(out.read_text()) if out.is_file() else {}
     for dtype in dtypes:
-        samples = [(h, w, n, measure_forward_mb(model, (h, w), n, device, dtype)) for h, w in sizes for n in (2, 5)]
+        if backend == "onnxruntime":
+            samples = [(h, w, n, onnxruntime_forward_mb(model, (h, w), n, device)) for h, w in sizes for n in (2, 5)]
+        else:
+            samples = [(h, w, n, measure_forward_mb(model, (h, w), n, device, dtype)) for h, w in sizes for n in (2, 5)]
         coef = fit_coefficients(samples)
-        key = calibration_key(device, dtype, model.config.source_features)
+        key = calibration_key(device, dtype, model.config.source_features, backend)
         table[key] = {"a": coef.a, "b": coef.b, "c": coef.c, "samples": samples, "hardware": hardware(device), "torch": torch.__version__}
         LOG.info("%s: a=%.4g b=%.4g c=%.2f", key, coef.a, coef.b, coef.c)
     out.write_text(json.dumps(table, indent=1) + "\n")
@@ -203,19 +257,28 @@ def main(argv: list[str] | None = None) -> int:
             model = ZipMVS(cfg).to(device).eval()
         model = fold_batchnorm(model)  # what DepthEstimator runs
         dtypes = [d.strip() for d in args.dtype.split(",") if d.strip()]
+        backends = [b.strip() for b in args.backend.split(",") if b.strip()]
+        unknown = set(backends) - set(BACKENDS)
+        if unknown:
+            return fail(f"--backend must be a comma list of {', '.join(BACKENDS)}, got {sorted(unknown)}")
         if args.calibrate is not None:
-            run_calibration(model, device, dtypes, args.calibrate, args.calib_sizes)
+            for backend in backends:
+                run_calibration(model, device, dtypes, args.calibrate, args.calib_sizes, backend)
             print(f"wrote memory calibration to {args.calibrate}")
             return 0
         records = []
         for dtype in dtypes:
-            coef = load_shipped_coefficients(calibration_key(device, dtype, model.config.source_features))
             for hw in args.sizes:
                 for views in args.views:
-                    rec = bench_one(model, hw, views, dtype, device, args, coef)
-                    rec["hardware"] = hardware(device)
-                    records.append(rec)
-                    LOG.info("%dx%d N=%d %s: %.3f s, peak %s MB", hw[0], hw[1], views, dtype, rec["latency_s"], f"{rec.get('peak_mb', float('nan')):.1f}")
+                    for backend in backends:
+                        coef = load_shipped_coefficients(calibration_key(device, dtype, model.config.source_features, backend))
+                        rec = bench_one(model, hw, views, dtype, device, args, coef, backend)
+                        rec["hardware"] = hardware(device)
+                        records.append(rec)
+                        LOG.info(
+                            "%dx%d N=%d %s %s: %.3f s, peak %s MB", hw[0], hw[1], views, dtype, backend,
+                            rec["latency_s"], f"{rec.get('peak_mb', float('nan')):.1f}",
+                        )
         print(markdown_table(records))
         if args.json is not None:
             args.json.parent.mkdir(parents=True, exist_ok=True)
