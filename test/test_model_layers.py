@@ -37,3 +37,81 @@ def test_fast_path_gradients_match() -> None:
     conv.weight.grad = None
     F.conv3d(x, conv.weight, conv.bias, (1, 2, 2), 1).square().sum().backward()
     assert torch.allclose(g_fast, x.grad, atol=1e-4) and torch.allclose(gw_fast, conv.weight.grad, atol=1e-4)
+
+
+def _grads(out: torch.Tensor, params: tuple[torch.Tensor, ...], seed: int = 1) -> tuple[torch.Tensor, ...]:
+    g = torch.rand(out.shape, generator=torch.Generator().manual_seed(seed))
+    return torch.autograd.grad(out, params, g)
+
+
+def _assert_close_rel(a: torch.Tensor, b: torch.Tensor, rtol: float = 1e-4) -> None:
+    a, b = a.detach(), b.detach()
+    scale = float(b.abs().max()) + 1e-6
+    assert float((a - b).abs().max()) <= rtol * scale, (float((a - b).abs().max()), scale)
+
+
+@pytest.mark.parametrize(
+    "c_out, stride, bias",
+    [(6, (1, 1, 1), False), (6, (1, 1, 1), True), (6, (2, 2, 2), False), (6, (1, 2, 2), True), (1, (1, 1, 1), True)],
+)
+def test_conv3d_training_path_matches_reference(c_out: int, stride: tuple[int, int, int], bias: bool) -> None:
+    """Every autograd path of Conv3d (stacked taps, output-stacked single channel, strided) gives
+    torch's conv3d output and the same gradients for input, weight and bias."""
+    torch.manual_seed(0)
+    conv = Conv3d(4, c_out, 3, stride=stride, padding=1, bias=bias)
+    x = torch.rand(2, 4, 7, 11, 13, requires_grad=True)
+    params = (x, conv.weight) + ((conv.bias,) if bias else ())
+    fast = conv(x)
+    ref = F.conv3d(x, conv.weight, conv.bias, stride, 1)
+    assert fast.shape == ref.shape
+    _assert_close_rel(fast, ref)
+    for a, b in zip(_grads(fast, params), _grads(ref, params)):
+        _assert_close_rel(a, b)
+    with torch.no_grad():
+        _assert_close_rel(conv(x), ref)
+
+
+@pytest.mark.parametrize(
+    "stride, out_pad, bias",
+    [((1, 2, 2), (0, 1, 1), False), ((1, 2, 2), (0, 1, 1), True), ((2, 2, 2), (1, 1, 1), False), ((2, 2, 2), (1, 1, 1), True)],
+)
+def test_conv_transpose3d_paths_match_reference(stride: tuple[int, int, int], out_pad: tuple[int, int, int], bias: bool) -> None:
+    """Depth stride 1 (per-slice without autograd, stacked taps with it) and depth stride 2
+    (interleaved even/odd outputs) equal torch's conv_transpose3d, gradients included."""
+    torch.manual_seed(0)
+    deconv = ConvTranspose3d(6, 4, 3, stride=stride, padding=1, output_padding=out_pad, bias=bias)
+    x = torch.rand(2, 6, 5, 6, 7, requires_grad=True)
+    params = (x, deconv.weight) + ((deconv.bias,) if bias else ())
+    fast = deconv(x)
+    ref = F.conv_transpose3d(x, deconv.weight, deconv.bias, stride, 1, out_pad)
+    assert fast.shape == ref.shape == (2, 4, 5 * stride[0], 12, 14)
+    _assert_close_rel(fast, ref)
+    for a, b in zip(_grads(fast, params), _grads(ref, params)):
+        _assert_close_rel(a, b)
+    with torch.no_grad():
+        _assert_close_rel(deconv(x), ref)
+
+
+def test_regularizer_training_gradients_match_torch_3d_convs() -> None:
+    """The whole 3D U-Net with the fast layers and with torch's own 3D convs: same logits and
+    parameter gradients in training mode (batch statistics)."""
+    from torch import nn
+
+    from zipmvs_ros.model.regularization import CostRegularization
+
+    torch.manual_seed(0)
+    fast = CostRegularization(1, (8, 16, 32, 32), full_downsampling=True)
+    plain = CostRegularization(1, (8, 16, 32, 32), full_downsampling=True)
+    plain.load_state_dict(fast.state_dict())
+    for module in plain.modules():
+        if isinstance(module, ConvTranspose3d):
+            module.forward = nn.ConvTranspose3d.forward.__get__(module)  # type: ignore[method-assign]
+        elif isinstance(module, Conv3d):
+            module.forward = nn.Conv3d.forward.__get__(module)  # type: ignore[method-assign]
+    cost = torch.rand(2, 1, 16, 12, 10)
+    out_fast, out_plain = fast(cost), plain(cost)
+    _assert_close_rel(out_fast, out_plain)
+    g_fast = _grads(out_fast, tuple(fast.parameters()))
+    g_plain = _grads(out_plain, tuple(plain.parameters()))
+    for a, b in zip(g_fast, g_plain):
+        _assert_close_rel(a, b, rtol=1e-3)

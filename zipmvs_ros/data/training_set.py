@@ -13,17 +13,21 @@ from __future__ import annotations
 
 import logging
 from pathlib import Path
-from typing import Sequence
+from typing import Iterator, Sequence
 
 import numpy as np
 import torch
-from torch.utils.data import Dataset
+from torch.utils.data import Dataset, Sampler
 
 from zipmvs_ros.core.camera import scale_intrinsics
 from zipmvs_ros.errors import ConfigError, InputError
 from zipmvs_ros.core.frame import Frame
 from zipmvs_ros.data.mvsnet_format import MVSNetScene, load_view, open_scene, resize_nearest
+from zipmvs_ros.data.sevenscenes import load_view_set, open_sequence
 from zipmvs_ros.data.synthetic import FAMILIES, make_sample
+from zipmvs_ros.data.view_set import ViewSet
+from zipmvs_ros.data.augment import PhotometricAugment
+from zipmvs_ros.data.crops import random_crop, resize_sample
 
 LOG = logging.getLogger(__name__)
 
@@ -167,3 +171,133 @@ class MVSNetDataset(Dataset):
         ref, (d_min, d_max) = load_view(scene, vid, load_depth=True)
         frames = [ref] + [load_view(scene, s, load_depth=False)[0] for s in self.source_ids(index)]
         return frames_to_item(frames, d_min, d_max, self.hw)
+
+
+class ViewSetDataset(Dataset):
+    """Full-size samples of fixed view sets (e.g. Middlebury stereo pairs), kept in memory."""
+
+    def __init__(self, view_sets: Sequence[ViewSet]) -> None:
+        if not view_sets:
+            raise ConfigError("ViewSetDataset needs at least one view set")
+        self.keys = [vs.key for vs in view_sets]
+        self.items = [frames_to_item(vs.frames, vs.depth_min, vs.depth_max) for vs in view_sets]
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
+        return dict(self.items[index])
+
+
+class SevenScenesDataset(Dataset):
+    """Reference positions of a 7-Scenes sequence with sources chosen by baseline and overlap.
+
+    Args:
+        root: the sequence folder.
+        positions: reference positions (see :func:`sevenscenes.split_positions`).
+        n_views: reference + n_views - 1 sources.
+        train: True draws the sources among the ``2 * (n_views - 1)`` best (torch's RNG, so
+            DataLoader workers differ); False takes the best.
+    """
+
+    def __init__(self, root: str | Path, positions: Sequence[int], n_views: int = 5, train: bool = False) -> None:
+        self.seq = open_sequence(root)
+        self.positions = [int(p) for p in positions]
+        if not self.positions or min(self.positions) < 0 or max(self.positions) >= len(self.seq.numbers):
+            raise ConfigError(f"positions must be a non-empty subset of 0..{len(self.seq.numbers) - 1}")
+        self.n_views = int(n_views)
+        self.train = bool(train)
+
+    def __len__(self) -> int:
+        return len(self.positions)
+
+    def view_set(self, index: int) -> ViewSet:
+        pool = 2 * (self.n_views - 1) if self.train else 0
+        rng = np.random.default_rng(int(torch.randint(0, 2**31 - 1, (1,)))) if self.train else None
+        return load_view_set(self.seq, self.positions[index], self.n_views, pool=pool, rng=rng)
+
+    def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
+        vs = self.view_set(index)
+        return frames_to_item(vs.frames, vs.depth_min, vs.depth_max)
+
+
+class CropAugmentDataset(Dataset):
+    """Random inference-scale crops (:func:`data.crops.random_crop`) of another dataset's
+    full-size samples, optionally rescaled first and photometrically augmented per view.
+
+    Args:
+        base: full-size samples (at least ``hw`` after scaling).
+        hw: crop size.
+        scale_range: the sample is scaled by a factor drawn from this range first (never below
+            what keeps it at least ``hw``).
+        augment: per-view photometric augmentation, or None.
+    """
+
+    def __init__(self, base: Dataset, hw: tuple[int, int], scale_range: tuple[float, float] = (1.0, 1.0),
+                 augment: PhotometricAugment | None = None) -> None:
+        self.base = base
+        self.hw = (int(hw[0]), int(hw[1]))
+        if not 0 < scale_range[0] <= scale_range[1]:
+            raise ConfigError(f"scale_range must satisfy 0 < lo <= hi, got {scale_range}")
+        self.scale_range = scale_range
+        self.augment = augment
+
+    def __len__(self) -> int:
+        return len(self.base)  # type: ignore[arg-type]
+
+    def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
+        rng = np.random.default_rng(int(torch.randint(0, 2**31 - 1, (1,))))
+        sample = self.base[index]
+        h, w = sample["images"].shape[2:]
+        lowest = max(self.hw[0] / h, self.hw[1] / w)
+        lo, hi = max(self.scale_range[0], lowest), max(self.scale_range[1], lowest)
+        factor = float(rng.uniform(lo, hi))
+        if abs(factor - 1.0) > 1e-3:
+            # Scaling by f then cropping hw = cropping hw / f, then resizing that window to hw.
+            window = (min(h, int(round(self.hw[0] / factor))), min(w, int(round(self.hw[1] / factor))))
+            sample = resize_sample(random_crop(sample, window, rng), self.hw)
+        else:
+            sample = random_crop(sample, self.hw, rng)
+        if self.augment is not None:
+            sample["images"] = self.augment(sample["images"], rng)
+        return sample
+
+
+class MixedBatchSampler(Sampler[list[int]]):
+    """Endless batches over a ConcatDataset, each batch from one part (parts may differ in view
+    count or size), the part drawn with probability proportional to ``weights``.
+
+    Args:
+        sizes: length of each part, in ConcatDataset order.
+        weights: relative share of batches per part.
+        batch_size: samples per batch.
+        seed: base seed; batch k of a run started at ``start`` is fully determined by (seed, k).
+        start: index of the first batch (resume).
+    """
+
+    def __init__(self, sizes: Sequence[int], weights: Sequence[float], batch_size: int, seed: int = 0,
+                 start: int = 0) -> None:
+        if len(sizes) != len(weights) or not sizes:
+            raise ConfigError("MixedBatchSampler needs one weight per part")
+        if min(sizes) < 1 or min(weights) < 0 or sum(weights) <= 0:
+            raise ConfigError(f"parts need >= 1 sample and weights >= 0 with a positive sum: {sizes}, {weights}")
+        self.sizes = [int(s) for s in sizes]
+        self.offsets = np.concatenate([[0], np.cumsum(self.sizes)[:-1]]).astype(int)
+        w = np.asarray(weights, dtype=np.float64)
+        self.probabilities = w / w.sum()
+        self.batch_size = int(batch_size)
+        self.seed = int(seed)
+        self.start = int(start)
+
+    def batch(self, k: int) -> list[int]:
+        """The indices of batch ``k``."""
+        rng = np.random.default_rng((self.seed, k))
+        part = int(rng.choice(len(self.sizes), p=self.probabilities))
+        picks = rng.choice(self.sizes[part], size=self.batch_size, replace=self.sizes[part] < self.batch_size)
+        return [int(self.offsets[part] + i) for i in picks]
+
+    def __iter__(self) -> Iterator[list[int]]:
+        k = self.start
+        while True:
+            yield self.batch(k)
+            k += 1

@@ -40,6 +40,7 @@ from zipmvs_ros.core.preview import compose_preview, depth_panel, map_panel, rob
 from zipmvs_ros.data.mvsnet_format import load_view, open_scene, resize_nearest
 from zipmvs_ros.data.synthetic import FAMILIES, HELDOUT_SEEDS, make_sample
 from zipmvs_ros.data.training_set import find_scenes
+from zipmvs_ros.data.view_set import ViewSet
 from zipmvs_ros.tools.cli_common import fail, parse_size, setup_logging
 from zipmvs_ros.training.metrics import THRESHOLDS, depth_metrics
 
@@ -49,24 +50,9 @@ FAMILY_CHOICES: tuple[str, ...] = FAMILIES + ("mixed", "all")
 ERROR_PICTURE_MAX: float = 0.10
 
 
-@dataclass
-class EvalCase:
-    """One reference view to evaluate.
-
-    Attributes:
-        key: unique id, e.g. "synthetic/space/1000000" or "mvsnet/scan1/00000003".
-        dataset: "synthetic" or "mvsnet".
-        group: family name (synthetic) or scene folder name (mvsnet).
-        frames: reference first (with ``depth_gt``), then the sources best first.
-        depth_min, depth_max: the reference's depth bracket.
-    """
-
-    key: str
-    dataset: str
-    group: str
-    frames: list[Frame]
-    depth_min: float
-    depth_max: float
+#: One reference view to evaluate (key e.g. "synthetic/space/1000000", "mvsnet/scan1/00000003",
+#: "middlebury/Teddy"; dataset "synthetic", "mvsnet", "middlebury" or "sevenscenes").
+EvalCase = ViewSet
 
 
 @dataclass

@@ -1,7 +1,17 @@
-"""zipmvs-train: train ZipMVS on synthetic scenes and/or MVSNet-layout folders.
+"""zipmvs-train: train ZipMVS on synthetic scenes, real photographs (Middlebury 2014 stereo,
+7-Scenes) and/or MVSNet-layout folders.
+
+With --crop, every training sample is a random window of a full-size sample (synthetic scenes
+rendered at --size, real photographs at their native size, both optionally rescaled by
+--scale-range first), so the network sees inference-scale pixels; --mix sets the share of
+batches drawn from each source (each batch comes from one source). Validation runs every
+--validate-every steps on the synthetic validation scenes, the held-back Middlebury scenes and
+the held-back 7-Scenes block; the weights with the best mean "within 2 %" are kept in
+RUN_DIR/best.pt (and --export-best).
 
 Example (the command behind the shipped weights is in docs/model.md):
-    zipmvs-train --run-dir runs/synth --steps 3000 --size 128x160 --train-scenes 1500
+    zipmvs-train --run-dir runs/mixed --steps 4000 --size 384x512 --crop 128x160 \
+        --middlebury ../shared/data/middlebury_eval3_q --sevenscenes ../shared/data/sevenscenes_seq
 """
 from __future__ import annotations
 
@@ -11,9 +21,18 @@ from pathlib import Path
 
 from torch.utils.data import ConcatDataset, Dataset
 
-from zipmvs_ros.errors import ZipMVSError
+from zipmvs_ros.data import middlebury_stereo
+from zipmvs_ros.data.augment import PhotometricAugment
+from zipmvs_ros.data.sevenscenes import open_sequence, split_positions
 from zipmvs_ros.data.synthetic import training_seeds
-from zipmvs_ros.data.training_set import MVSNetDataset, SyntheticMVSDataset
+from zipmvs_ros.data.training_set import (
+    CropAugmentDataset,
+    MVSNetDataset,
+    SevenScenesDataset,
+    SyntheticMVSDataset,
+    ViewSetDataset,
+)
+from zipmvs_ros.errors import ConfigError, ZipMVSError
 from zipmvs_ros.model.checkpoint import load_model, save_checkpoint
 from zipmvs_ros.tools.cli_common import fail, parse_size, setup_logging
 from zipmvs_ros.training.sample_cache import CachedDataset
@@ -23,6 +42,26 @@ LOG = logging.getLogger("zipmvs.train")
 #: Validation scenes come from here: ordinary (non-held-out) seeds that training never draws
 #: as long as --train-start + --train-scenes stays below it.
 VALIDATION_SEED_START = 900_000
+#: Middlebury scenes held back for validation (never trained on); no scene of a pair
+#: (Piano/PianoL, Playtable/PlaytableP) is split across training and validation.
+DEFAULT_MIDDLEBURY_VAL = "Adirondack,Pipes,Vintage"
+SOURCES = ("synthetic", "middlebury", "sevenscenes", "mvsnet")
+
+
+def parse_mix(text: str) -> dict[str, float]:
+    """"synthetic=0.3,middlebury=0.35" -> {"synthetic": 0.3, "middlebury": 0.35}."""
+    out: dict[str, float] = {}
+    for part in filter(None, (p.strip() for p in text.split(","))):
+        name, _, value = part.partition("=")
+        if name not in SOURCES:
+            raise argparse.ArgumentTypeError(f"unknown source {name!r} in --mix (use {', '.join(SOURCES)})")
+        try:
+            out[name] = float(value)
+        except ValueError as exc:
+            raise argparse.ArgumentTypeError(f"--mix {part!r}: expected NAME=WEIGHT") from exc
+        if out[name] < 0:
+            raise argparse.ArgumentTypeError(f"--mix {part!r}: weights must be >= 0")
+    return out
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -38,7 +77,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--train-start", type=int, default=0, help="first training seed")
     p.add_argument("--val-scenes", type=int, default=16, help="validation scenes (not the held-out split)")
     p.add_argument("--mvsnet", type=Path, action="append", default=[], help="MVSNet/DTU folder with GT depth (repeatable)")
-    p.add_argument("--no-synthetic", action="store_true", help="train on --mvsnet folders only")
+    p.add_argument("--no-synthetic", action="store_true", help="no synthetic scenes (real and --mvsnet data only)")
+    p.add_argument("--middlebury", type=Path, default=None, help="Middlebury 2014 stereo folder (MiddEval3 layout)")
+    p.add_argument("--middlebury-val", default=DEFAULT_MIDDLEBURY_VAL,
+                   help=f"comma-separated Middlebury scenes held back for validation (default {DEFAULT_MIDDLEBURY_VAL})")
+    p.add_argument("--sevenscenes", type=Path, default=None, help="7-Scenes sequence folder")
+    p.add_argument("--sevenscenes-val", type=int, default=8,
+                   help="7-Scenes validation references, spread over the held-back last 20 %% (default 8)")
+    p.add_argument("--crop", type=parse_size, default=None,
+                   help="train on random HxW windows of full-size samples (synthetic rendered at --size)")
+    p.add_argument("--scale-range", type=float, nargs=2, default=(1.0, 1.0), metavar=("LO", "HI"),
+                   help="with --crop: rescale each sample by a factor in [LO, HI] before cropping")
+    p.add_argument("--no-augment", action="store_true", help="no photometric augmentation")
+    p.add_argument("--mix", type=parse_mix, default={},
+                   help="share of batches per source, e.g. synthetic=0.3,middlebury=0.35,sevenscenes=0.35 "
+                        "(default: proportional to size)")
+    p.add_argument("--val-size", type=parse_size, default=None,
+                   help="size of the synthetic validation scenes (default: --crop or --size)")
+    p.add_argument("--validate-every", type=int, default=0, help="steps between validations (0: once per scaled epoch)")
+    p.add_argument("--export-best", type=Path, default=None,
+                   help="copy the best-validating weights here whenever they improve")
     p.add_argument("--cache-dir", type=Path, default=None, help="where rendered samples are kept (default RUN_DIR/cache)")
     p.add_argument("--device", default="cpu")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: default)")
@@ -52,36 +110,74 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def build_datasets(args: argparse.Namespace) -> tuple[Dataset, Dataset | None]:
-    parts: list[Dataset] = []
+def _wrap(ds: Dataset, args: argparse.Namespace) -> Dataset:
+    if args.crop is None:
+        return ds
+    augment = None if args.no_augment else PhotometricAugment()
+    return CropAugmentDataset(ds, args.crop, tuple(args.scale_range), augment)
+
+
+def build_datasets(args: argparse.Namespace) -> tuple[Dataset, dict[str, Dataset], list[float]]:
+    """Training parts (concatenated), named validation sets and each part's batch share."""
+    parts: list[tuple[str, Dataset]] = []
+    val: dict[str, Dataset] = {}
     cache_dir = args.cache_dir or args.run_dir / "cache"
+    val_hw = args.val_size or args.crop or args.size
     if not args.no_synthetic:
         seeds = training_seeds(args.train_scenes, args.train_start)
         if seeds[-1] >= VALIDATION_SEED_START:
             raise ZipMVSError(f"training seeds reach {seeds[-1]}, into the validation seeds from {VALIDATION_SEED_START}")
         synth = SyntheticMVSDataset(seeds, args.family, args.size, args.views)
         tag = f"{args.family}_{args.size[0]}x{args.size[1]}_v{args.views}_s{args.train_start}"
-        parts.append(CachedDataset(synth, cache_dir / tag))
+        parts.append(("synthetic", _wrap(CachedDataset(synth, cache_dir / tag), args)))
+        if args.val_scenes > 0:
+            val_seeds = training_seeds(args.val_scenes, VALIDATION_SEED_START)
+            val["synthetic"] = CachedDataset(
+                SyntheticMVSDataset(val_seeds, args.family, val_hw, args.views),
+                cache_dir / f"val_{args.family}_{val_hw[0]}x{val_hw[1]}_v{args.views}",
+            )
+    if args.middlebury is not None:
+        held = [n for n in args.middlebury_val.split(",") if n]
+        names = [p.name for p in middlebury_stereo.scene_folders(args.middlebury)]
+        train_names = [n for n in names if n not in held]
+        if not train_names:
+            raise ConfigError("every Middlebury scene is held back for validation")
+        parts.append(("middlebury", _wrap(ViewSetDataset(middlebury_stereo.load_scenes(args.middlebury, train_names)), args)))
+        if held:
+            val["middlebury"] = ViewSetDataset(middlebury_stereo.load_scenes(args.middlebury, held))
+    if args.sevenscenes is not None:
+        n_frames = len(open_sequence(args.sevenscenes).numbers)
+        train_pos, val_pos = split_positions(n_frames)
+        parts.append(("sevenscenes", _wrap(SevenScenesDataset(args.sevenscenes, train_pos, args.views, train=True), args)))
+        if args.sevenscenes_val > 0:
+            step = max(1, len(val_pos) // args.sevenscenes_val)
+            val["sevenscenes"] = SevenScenesDataset(args.sevenscenes, val_pos[::step][: args.sevenscenes_val], args.views)
     for folder in args.mvsnet:
-        parts.append(MVSNetDataset(folder, n_views=args.views, hw=args.size, train=True))
+        parts.append(("mvsnet", _wrap(MVSNetDataset(folder, n_views=args.views, hw=args.size, train=True), args)))
     if not parts:
-        raise ZipMVSError("no training data: drop --no-synthetic or give --mvsnet folders")
-    train = parts[0] if len(parts) == 1 else ConcatDataset(parts)
-    val = None
-    if args.val_scenes > 0:
-        val_seeds = training_seeds(args.val_scenes, VALIDATION_SEED_START)
-        val = CachedDataset(
-            SyntheticMVSDataset(val_seeds, args.family, args.size, args.views),
-            cache_dir / f"val_{args.family}_{args.size[0]}x{args.size[1]}_v{args.views}",
-        )
-    return train, val
+        raise ZipMVSError("no training data: drop --no-synthetic or give --middlebury, --sevenscenes or --mvsnet")
+    unknown = set(args.mix) - {name for name, _ in parts}
+    if unknown:
+        raise ConfigError(f"--mix names sources without data: {', '.join(sorted(unknown))}")
+    weights = [args.mix.get(name, 0.0) if args.mix else float(len(ds)) for name, ds in parts]  # type: ignore[arg-type]
+    if sum(weights) <= 0:
+        raise ConfigError("--mix gives every source weight 0")
+    datasets = [ds for _, ds in parts]
+    train = datasets[0] if len(datasets) == 1 else ConcatDataset(datasets)
+    return train, val, weights
+
+
+def _source_names(args: argparse.Namespace) -> list[str]:
+    names = [] if args.no_synthetic else ["synthetic"]
+    names += [n for n, on in (("middlebury", args.middlebury), ("sevenscenes", args.sevenscenes)) if on is not None]
+    return names + ["mvsnet"] * len(args.mvsnet)
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     setup_logging(args.verbose)
     try:
-        train, val = build_datasets(args)
+        train, val, weights = build_datasets(args)
         settings = TrainSettings(
             steps=args.steps,
             batch_size=args.batch_size,
@@ -91,16 +187,22 @@ def main(argv: list[str] | None = None) -> int:
             threads=args.threads,
             workers=args.workers,
             checkpoint_every=args.checkpoint_every,
+            validate_every=args.validate_every,
+            part_weights=tuple(weights) if isinstance(train, ConcatDataset) else (),
         )
         metadata = {
-            "data": "synthetic" if not args.no_synthetic else "mvsnet",
+            "data": [name for name in SOURCES if name in _source_names(args)],
+            "mix": dict(zip(_source_names(args), weights)),
+            "crop": list(args.crop) if args.crop else None,
+            "middlebury_val": args.middlebury_val if args.middlebury else None,
             "family": args.family,
             "train_scenes": args.train_scenes,
             "train_size": list(args.size),
             "views": args.views,
             "mvsnet": [str(p) for p in args.mvsnet],
         }
-        trainer = Trainer(args.run_dir, train, val, settings, init_weights=args.init, metadata=metadata)
+        trainer = Trainer(args.run_dir, train, val or None, settings, init_weights=args.init, metadata=metadata,
+                          export_best=args.export_best)
         metrics = trainer.run(progress=not args.no_progress)
         if args.export is not None:
             model = load_model(args.run_dir / "checkpoint.pt")

@@ -12,9 +12,10 @@ from typing import Any, Iterator
 
 import numpy as np
 import torch
-from torch.utils.data import DataLoader, Dataset
+from torch.utils.data import ConcatDataset, DataLoader, Dataset
 
 from zipmvs_ros.errors import CheckpointError, ConfigError
+from zipmvs_ros.data.training_set import MixedBatchSampler
 from zipmvs_ros.model.checkpoint import read_checkpoint, save_checkpoint
 from zipmvs_ros.model.config import ZipMVSConfig
 from zipmvs_ros.model.zipmvs import ZipMVS
@@ -39,6 +40,8 @@ class TrainSettings:
     checkpoint_every: int = 100
     validate_every: int = 0  # 0: once per scaled epoch (steps / 24)
     grad_clip: float = 5.0
+    #: with several training parts: the share of batches drawn from each (ConcatDataset order)
+    part_weights: tuple[float, ...] = ()
     loss_weights: LossWeights = field(default_factory=LossWeights)
 
     def validate(self) -> None:
@@ -87,30 +90,48 @@ def _infinite(loader: DataLoader) -> Iterator[dict[str, torch.Tensor]]:
         yield from loader
 
 
+def selection_score(metrics: dict[str, dict[str, float]]) -> float:
+    """The number the best weights are chosen by: mean "within 2 %" share over validation sets."""
+    values = [m["within_2pct"] for m in metrics.values() if math.isfinite(m.get("within_2pct", float("nan")))]
+    return float(np.mean(values)) if values else float("nan")
+
+
 class Trainer:
     """Runs and resumes a training job writing into ``run_dir``.
 
     Files: checkpoint.pt (resumable: weights, optimizer, step), train_log.jsonl (one record per
-    step with loss per level), val_log.jsonl (validation metrics per scaled epoch),
-    settings.json.
+    step with loss per level), val_log.jsonl (validation metrics per validation set), best.pt
+    and best.json (the weights with the best :func:`selection_score` so far, also copied to
+    ``export_best`` when given), settings.json.
+
+    ``val_set`` is one dataset or a dict of named datasets (samples may differ in size and view
+    count between and within them: they are run one at a time).
     """
 
     def __init__(
         self,
         run_dir: str | Path,
         train_set: Dataset,
-        val_set: Dataset | None,
+        val_set: Dataset | dict[str, Dataset] | None,
         settings: TrainSettings,
         model_config: ZipMVSConfig | None = None,
         init_weights: str | Path | None = None,
         metadata: dict[str, Any] | None = None,
+        export_best: str | Path | None = None,
     ) -> None:
         settings.validate()
         self.run_dir = Path(run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.settings = settings
         self.train_set = train_set
-        self.val_set = val_set
+        self.val_sets: dict[str, Dataset] = (
+            {} if val_set is None else dict(val_set) if isinstance(val_set, dict) else {"validation": val_set}
+        )
+        self.export_best = None if export_best is None else Path(export_best)
+        self.best_score = float("-inf")
+        best_json = self.run_dir / "best.json"
+        if best_json.is_file():
+            self.best_score = float(json.loads(best_json.read_text())["score"])
         self.device = torch.device(settings.device)
         self.metadata = dict(metadata or {})
         if settings.threads > 0:
@@ -149,21 +170,46 @@ class Trainer:
             extra={"optimizer": self.optimizer.state_dict(), "step": self.step},
         )
 
+    def _loader(self) -> DataLoader:
+        s = self.settings
+        common: dict[str, Any] = {"num_workers": s.workers, "persistent_workers": s.workers > 0}
+        if isinstance(self.train_set, ConcatDataset) and s.part_weights:
+            sizes = [len(d) for d in self.train_set.datasets]  # type: ignore[arg-type]
+            sampler = MixedBatchSampler(sizes, s.part_weights, s.batch_size, seed=s.seed, start=self.step)
+            return DataLoader(self.train_set, batch_sampler=sampler, **common)
+        gen = torch.Generator().manual_seed(s.seed + self.step)
+        return DataLoader(self.train_set, batch_size=s.batch_size, shuffle=True, drop_last=True, generator=gen, **common)
+
+    def validate(self) -> dict[str, float]:
+        """Score every validation set; keep the weights when the selection score improves.
+
+        Returns:
+            the flat metrics of the first set plus "score" and "step".
+        """
+        metrics = {name: evaluate_dataset(self.model, ds, self.device) for name, ds in self.val_sets.items()}
+        score = selection_score(metrics)
+        record = {"step": self.step, "score": score, **{name: m for name, m in metrics.items()}}
+        with open(self.run_dir / "val_log.jsonl", "a", encoding="utf-8") as vlog:
+            vlog.write(json.dumps(record) + "\n")
+        for name, m in metrics.items():
+            LOG.info("step %d %s: abs_rel %.4f within_2pct %.3f", self.step, name, m["abs_rel"], m["within_2pct"])
+        if math.isfinite(score) and score > self.best_score:
+            self.best_score = score
+            meta = {**self.metadata, "step": self.step, "validation": metrics, "selection_score": score}
+            save_checkpoint(self.run_dir / "best.pt", self.model, metadata=meta)
+            if self.export_best is not None:
+                save_checkpoint(self.export_best, self.model, metadata=meta)
+            (self.run_dir / "best.json").write_text(json.dumps(record, indent=2) + "\n")
+            LOG.info("step %d: new best selection score %.4f", self.step, score)
+        first = next(iter(metrics.values()))
+        return {**first, "score": score, "step": self.step}
+
     def run(self, progress: bool = True) -> dict[str, float]:
         """Train until ``settings.steps``; returns the last validation metrics (or {})."""
         s = self.settings
         epoch_len = max(1, math.ceil(s.steps / PAPER_EPOCHS))
         val_every = s.validate_every or epoch_len
-        gen = torch.Generator().manual_seed(s.seed + self.step)
-        loader = DataLoader(
-            self.train_set,
-            batch_size=s.batch_size,
-            shuffle=True,
-            num_workers=s.workers,
-            drop_last=True,
-            generator=gen,
-            persistent_workers=s.workers > 0,
-        )
+        loader = self._loader()
         bar = None
         if progress:
             from tqdm import tqdm
@@ -195,12 +241,8 @@ class Trainer:
                     bar.set_postfix(loss=f"{record['loss']:.4f}", refined=f"{terms['refined']:.4f}")
                 if self.step % s.checkpoint_every == 0 or self.step == s.steps:
                     self.save()
-                if self.val_set is not None and (self.step % val_every == 0 or self.step == s.steps):
-                    last_val = evaluate_dataset(self.model, self.val_set, self.device)
-                    last_val["step"] = self.step
-                    with open(self.run_dir / "val_log.jsonl", "a", encoding="utf-8") as vlog:
-                        vlog.write(json.dumps(last_val) + "\n")
-                    LOG.info("step %d validation abs_rel %.4f within_2pct %.3f", self.step, last_val["abs_rel"], last_val["within_2pct"])
+                if self.val_sets and (self.step % val_every == 0 or self.step == s.steps):
+                    last_val = self.validate()
         if bar is not None:
             bar.close()
         return last_val

@@ -1,0 +1,59 @@
+"""The training loop: mixed-source batches, validation on named sets, best-weights export and
+resuming."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import torch
+from torch.utils.data import ConcatDataset
+
+from zipmvs_ros.data.synthetic import make_sample
+from zipmvs_ros.data.training_set import frames_to_item
+from zipmvs_ros.model.checkpoint import load_model, read_checkpoint
+from zipmvs_ros.training.trainer import Trainer, TrainSettings, selection_score
+
+
+def _items(seeds: list[int], views: int) -> list[dict[str, torch.Tensor]]:
+    out = []
+    for seed in seeds:
+        s = make_sample(seed, "object", (64, 80), views)
+        out.append(frames_to_item(s.frames, s.depth_min, s.depth_max))
+    return out
+
+
+def test_selection_score_is_the_mean_share_within_2pct() -> None:
+    assert selection_score({"a": {"within_2pct": 0.2}, "b": {"within_2pct": 0.6}}) == 0.4
+    assert selection_score({"a": {"within_2pct": float("nan")}, "b": {"within_2pct": 0.6}}) == 0.6
+
+
+def test_train_validate_export_and_resume(tmp_path: Path) -> None:
+    torch.set_num_threads(1)
+    two_view, three_view = _items([1, 2], 2), _items([3, 4], 3)
+    train = ConcatDataset([two_view, three_view])  # parts differ in view count: one part per batch
+    val = {"pairs": _items([5], 2), "triples": _items([6], 3)}
+    settings = TrainSettings(steps=2, batch_size=2, lr=1e-3, workers=0, checkpoint_every=1, validate_every=1,
+                             part_weights=(1.0, 1.0))
+    export = tmp_path / "exported.pt"
+    trainer = Trainer(tmp_path / "run", train, val, settings, export_best=export)
+    before = {k: v.clone() for k, v in trainer.model.state_dict().items()}
+    trainer.run(progress=False)
+    assert trainer.step == 2
+    assert any(not torch.equal(before[k], v) for k, v in trainer.model.state_dict().items())
+    records = [json.loads(line) for line in (tmp_path / "run" / "val_log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in records] == [1, 2]
+    assert {"pairs", "triples"} <= set(records[0])
+    best = json.loads((tmp_path / "run" / "best.json").read_text())
+    assert best["score"] == max(r["score"] for r in records)
+    meta = read_checkpoint(export)["metadata"]
+    assert meta["step"] == best["step"] and set(meta["validation"]) == {"pairs", "triples"}
+    load_model(export)  # a plain, strict-loadable checkpoint
+    steps = [json.loads(line)["step"] for line in (tmp_path / "run" / "train_log.jsonl").read_text().splitlines()]
+    assert steps == [1, 2]
+    # Resume: a new Trainer on the same folder continues from step 2 with the kept best score.
+    more = TrainSettings(steps=3, batch_size=2, lr=1e-3, workers=0, checkpoint_every=1, validate_every=10,
+                         part_weights=(1.0, 1.0))
+    again = Trainer(tmp_path / "run", train, val, more)
+    assert again.step == 2 and again.best_score == best["score"]
+    again.run(progress=False)
+    assert again.step == 3

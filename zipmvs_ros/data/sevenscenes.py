@@ -1,0 +1,176 @@
+"""A Microsoft 7-Scenes RGB-D sequence as posed multi-view stereo problems.
+
+Layout: ``frame-NNNNNN.color.jpg``, ``frame-NNNNNN.depth.png`` (uint16 mm, 0 and 65535 = no
+depth), ``frame-NNNNNN.pose.txt`` (4x4 camera -> world, metres) and ``camera-intrinsics.txt``
+(3x3 K, used for colour and depth). Sources of a reference are chosen by baseline and overlap
+(:func:`rank_sources`); the depth bracket of a reference is its GT's robust range widened by
+``RANGE_MARGIN`` (Kinect depth holes and edge misregistration make exact extremes unreliable).
+"""
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from zipmvs_ros.core.frame import Frame
+from zipmvs_ros.data.mvsnet_format import read_image
+from zipmvs_ros.data.view_set import ViewSet
+from zipmvs_ros.errors import InputError
+
+RANGE_MARGIN: float = 0.2  #: bracket = [p1 / (1 + m), p99 * (1 + m)] of the reference's GT depth
+#: Preferred baseline as a share of the reference's median depth, and the accepted band.
+TARGET_BASELINE: float = 0.08
+BASELINE_BAND: tuple[float, float] = (0.02, 0.3)
+_FRAME = re.compile(r"frame-(\d+)\.color\.(jpg|png)$")
+
+
+@dataclass(frozen=True)
+class SevenScenesSequence:
+    """Index of one sequence folder: frame numbers (sorted), intrinsics and poses."""
+
+    root: Path
+    numbers: list[int]
+    K: np.ndarray
+    poses: np.ndarray  # (N, 4, 4) camera -> world
+
+    @property
+    def name(self) -> str:
+        return self.root.name
+
+    def _path(self, number: int, suffix: str) -> Path:
+        return self.root / f"frame-{number:06d}.{suffix}"
+
+    def depth(self, index: int) -> np.ndarray:
+        """(480, 640) float32 depth in metres of frame ``index`` (position in ``numbers``), NaN unknown."""
+        import cv2
+
+        path = self._path(self.numbers[index], "depth.png")
+        raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        if raw is None or raw.dtype != np.uint16:
+            raise InputError(f"{path}: missing or not a 16-bit depth PNG")
+        depth = raw.astype(np.float32) / 1000.0
+        depth[(raw == 0) | (raw == 65535)] = np.nan
+        return depth
+
+    def frame(self, index: int, with_depth: bool = False) -> Frame:
+        """Frame ``index`` (position in ``numbers``) with its pose, optionally its GT depth."""
+        number = self.numbers[index]
+        path = self._path(number, "color.jpg")
+        if not path.is_file():
+            path = self._path(number, "color.png")
+        return Frame(read_image(path), self.K, self.poses[index], name=f"{number:06d}", frame_id=self.name,
+                     depth_gt=self.depth(index) if with_depth else None)
+
+
+def _read_matrix(path: Path, shape: tuple[int, int]) -> np.ndarray:
+    try:
+        m = np.loadtxt(path, dtype=np.float64)
+    except (OSError, ValueError) as exc:
+        raise InputError(f"{path}: cannot read a {shape[0]}x{shape[1]} matrix ({exc})") from exc
+    if m.shape != shape or not np.isfinite(m).all():
+        raise InputError(f"{path}: expected a finite {shape[0]}x{shape[1]} matrix, got shape {m.shape}")
+    return m
+
+
+def _orthonormalise(pose: np.ndarray) -> np.ndarray:
+    """Nearest rotation (SVD) for the rotation block: the files carry rotations whose rows are
+    orthonormal only to about 1e-3 (tracker drift and printing)."""
+    u, _, vt = np.linalg.svd(pose[:3, :3])
+    out = pose.copy()
+    out[:3, :3] = u @ np.diag([1.0, 1.0, np.linalg.det(u @ vt)]) @ vt
+    out[3] = (0.0, 0.0, 0.0, 1.0)
+    return out
+
+
+def open_sequence(root: str | Path) -> SevenScenesSequence:
+    """Index a sequence folder (frames with colour, depth and pose)."""
+    root = Path(root)
+    if not root.is_dir():
+        raise InputError(f"{root}: not a folder")
+    numbers = sorted(int(m.group(1)) for p in root.iterdir() if (m := _FRAME.match(p.name)))
+    numbers = [n for n in numbers if (root / f"frame-{n:06d}.pose.txt").is_file()]
+    if len(numbers) < 2:
+        raise InputError(f"{root}: fewer than 2 frames with frame-NNNNNN.color.jpg and .pose.txt")
+    K = _read_matrix(root / "camera-intrinsics.txt", (3, 3))
+    poses = np.stack([_orthonormalise(_read_matrix(root / f"frame-{n:06d}.pose.txt", (4, 4))) for n in numbers])
+    return SevenScenesSequence(root, numbers, K, poses)
+
+
+def rank_sources(seq: SevenScenesSequence, ref: int, candidates: list[int], depth: np.ndarray,
+                 n_points: int = 400) -> list[tuple[int, float]]:
+    """Score candidate sources of reference ``ref`` (positions in the sequence), best first.
+
+    A source scores the share of (subsampled) reference GT points that land inside it in front
+    of the camera, times a baseline term that peaks at TARGET_BASELINE of the median depth;
+    sources outside BASELINE_BAND score 0 and are dropped.
+    """
+    h, w = depth.shape
+    ys, xs = np.nonzero(np.isfinite(depth))
+    if xs.size == 0:
+        return []
+    pick = np.linspace(0, xs.size - 1, min(n_points, xs.size)).astype(int)
+    z = depth[ys[pick], xs[pick]].astype(np.float64)
+    rays = np.linalg.inv(seq.K) @ np.stack([xs[pick], ys[pick], np.ones_like(z)])
+    pts_ref = np.vstack([rays * z, np.ones_like(z)])
+    world = seq.poses[ref] @ pts_ref
+    median = float(np.median(z))
+    scored = []
+    for c in candidates:
+        baseline = float(np.linalg.norm(seq.poses[c][:3, 3] - seq.poses[ref][:3, 3])) / median
+        if not BASELINE_BAND[0] <= baseline <= BASELINE_BAND[1]:
+            continue
+        cam = np.linalg.inv(seq.poses[c]) @ world
+        front = cam[2] > 1e-3
+        uv = (seq.K @ cam[:3])[:2] / np.where(front, cam[2], 1.0)
+        inside = front & (uv[0] >= 0) & (uv[0] <= w - 1) & (uv[1] >= 0) & (uv[1] <= h - 1)
+        score = float(inside.mean()) * float(np.exp(-0.5 * (np.log(baseline / TARGET_BASELINE) / 0.7) ** 2))
+        if score > 0:
+            scored.append((c, score))
+    return sorted(scored, key=lambda t: -t[1])
+
+
+def depth_bracket(depth: np.ndarray) -> tuple[float, float]:
+    """Robust (d_min, d_max) of a GT depth map, widened by RANGE_MARGIN."""
+    valid = depth[np.isfinite(depth)]
+    if valid.size < 100:
+        raise InputError(f"only {valid.size} pixels with GT depth")
+    lo, hi = np.percentile(valid, [1, 99])
+    return float(lo / (1.0 + RANGE_MARGIN)), float(hi * (1.0 + RANGE_MARGIN))
+
+
+def load_view_set(seq: SevenScenesSequence, ref: int, n_views: int, window: tuple[int, int] = (5, 20),
+                  pool: int = 0, rng: np.random.Generator | None = None) -> ViewSet:
+    """Reference ``ref`` with ``n_views - 1`` sources from positions ref ± window[0]..window[1].
+
+    Args:
+        pool: 0 takes the best sources; k > 0 draws them at random among the k best (training).
+        rng: random generator for the draw (required when pool > 0).
+    """
+    lo, hi = window
+    candidates = [ref + s * d for d in range(lo, hi + 1) for s in (-1, 1) if 0 <= ref + s * d < len(seq.numbers)]
+    ref_frame = seq.frame(ref, with_depth=True)
+    ranked = [c for c, _ in rank_sources(seq, ref, candidates, ref_frame.depth_gt)]
+    need = n_views - 1
+    if len(ranked) < need:
+        raise InputError(f"{seq.name} frame {seq.numbers[ref]}: {len(ranked)} usable sources < {need}")
+    if pool > 0:
+        if rng is None:
+            raise InputError("load_view_set: pool > 0 needs an rng")
+        choice = rng.choice(min(pool, len(ranked)), size=need, replace=False)
+        chosen = [ranked[int(i)] for i in sorted(choice)]
+    else:
+        chosen = ranked[:need]
+    d_min, d_max = depth_bracket(ref_frame.depth_gt)
+    frames = [ref_frame] + [seq.frame(c) for c in chosen]
+    return ViewSet(f"sevenscenes/{seq.name}/{ref_frame.name}", "sevenscenes", seq.name, frames, d_min, d_max)
+
+
+def split_positions(n_frames: int, val_fraction: float = 0.2, gap: int = 20) -> tuple[list[int], list[int]]:
+    """Training and validation reference positions: the last ``val_fraction`` of the sequence is
+    validation; ``gap`` positions before it are dropped so no training reference or source
+    (at most window[1] = 20 positions away) sees the validation block's views."""
+    n_val = max(1, int(round(n_frames * val_fraction)))
+    start = n_frames - n_val
+    return list(range(0, max(0, start - gap))), list(range(start, n_frames))
