@@ -36,6 +36,7 @@ from zipmvs_ros.ros.conversions import ns_to_stamp, stamp_to_ns
 from zipmvs_ros.ros.images import image_to_array, image_to_depth, rgb_to_image
 from zipmvs_ros.ros.pointcloud import pointcloud2_to_xyz_rgb
 from zipmvs_ros.ros.poses import matrix_to_pose_stamped
+from ros_helpers import node_status, spin_until
 
 REPO = Path(__file__).resolve().parents[1]
 BAG = REPO / "bags" / "space_flyaround"
@@ -108,20 +109,11 @@ class Probe:
         self.node.destroy_node()
 
     def spin_until(self, cond: Callable[[], bool], timeout_s: float) -> bool:
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            if cond():
-                return True
-            self.executor.spin_once(timeout_sec=0.05)
-        return cond()
+        return spin_until(self.executor, cond, timeout_s)
 
     def diag(self) -> dict[str, str]:
         """Key/values of the newest diagnostics report ({} before the first)."""
-        for msg in reversed(self.got.diagnostics):
-            for st in msg.status:
-                if st.name.startswith("zipmvs_node"):
-                    return {kv.key: kv.value for kv in st.values}
-        return {}
+        return node_status(self.got.diagnostics)[2]
 
     def counter(self, name: str) -> int:
         return int(self.diag().get(name, "0"))

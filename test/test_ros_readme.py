@@ -32,6 +32,7 @@ from zipmvs_ros.data.bags import read_frames
 from zipmvs_ros.ros.conversions import stamp_to_ns
 from zipmvs_ros.ros.images import image_to_depth
 from zipmvs_ros.ros.pointcloud import pointcloud2_to_xyz_rgb
+from ros_helpers import node_status
 
 REPO = Path(__file__).resolve().parents[1]
 TIMEOUT_S = 150.0  # node start-up (torch, weights) + a few 256x320 inferences on a loaded 2-core CPU
@@ -80,11 +81,7 @@ def probe() -> Iterator[tuple[rclpy.node.Node, SingleThreadedExecutor, dict[str,
 
 
 def _diag(got: dict[str, list]) -> dict[str, str]:
-    for msg in reversed(got["diag"]):
-        for st in msg.status:
-            if st.name.startswith("zipmvs_node"):
-                return {kv.key: kv.value for kv in st.values}
-    return {}
+    return node_status(got["diag"])[2]
 
 
 @pytest.mark.parametrize("bag", ["space_flyaround", "ground_robot"])

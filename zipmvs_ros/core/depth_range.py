@@ -24,8 +24,9 @@ map against the range it was estimated with. When more than ``saturation_fractio
 confident pixels lie within ``saturation_band`` (relative) of a bound, the scene probably extends
 beyond it: that bound is pushed out by ``1 + 2 * margin`` for the following inferences (again at
 every saturated map, never beyond the envelope; the push decays back by its square root at every
-map that does not saturate). When fewer than ``collapse_fraction`` of the valid pixels are
-confident, the map history is dropped and both bounds are pushed out. A range narrower than
+map that does not saturate; with fewer than ``min_valid_pixels`` confident pixels every valid
+pixel counts, since a range that misses the scene piles the depth up at a bound *and* removes the
+confidence). When fewer than ``collapse_fraction`` of the valid pixels are confident, the map history is dropped and both bounds are pushed out. A range narrower than
 ``min_ratio`` (``d_max / d_min``) is widened around its geometric centre.
 
 The median of the last map's valid depths is also kept (:attr:`DepthRangeEstimator.scene_depth`):
@@ -33,6 +34,7 @@ the keyframe buffer uses it to measure translation relative to the scene.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections import deque
 from dataclasses import dataclass
@@ -124,9 +126,12 @@ class MapCheck:
     Attributes:
         updated: the map had enough confident pixels and entered the history.
         confident_fraction: share of the valid pixels that are confident (NaN: no valid pixel).
-        near_fraction, far_fraction: share of the confident pixels at the near / far bound of the
-            range the map was estimated with (NaN when that range was not given or no pixel counts).
+        near_fraction, far_fraction: share of the confident pixels (of every valid pixel when fewer
+            than ``min_valid_pixels`` are confident) at the near / far bound of the range the map was
+            estimated with (NaN when that range was not given or no pixel counts).
         collapsed: ``confident_fraction`` is below ``collapse_fraction``.
+        saturation_fraction: the configured threshold of ``near_fraction`` / ``far_fraction``.
+        confident_only: the fractions count confident pixels only (else every valid pixel).
     """
 
     updated: bool
@@ -135,6 +140,7 @@ class MapCheck:
     far_fraction: float
     collapsed: bool
     saturation_fraction: float
+    confident_only: bool = True
 
     @property
     def saturated_near(self) -> bool:
@@ -227,11 +233,11 @@ class DepthRangeEstimator:
             conf = np.asarray(confidence_hw, dtype=np.float64)
             if conf.shape != depth.shape:
                 raise InputError(f"confidence shape {conf.shape} != depth shape {depth.shape}")
-        n_valid = int(valid.sum())
+        all_valid = depth[valid]
         if confidence_hw is not None:
             valid &= np.nan_to_num(conf, nan=0.0) > self.config.min_confidence
         values = depth[valid]
-        check = self._check(values, n_valid, used_range)
+        check = self._check(values, all_valid, used_range)
         self._push(check)
         if values.size < self.config.min_valid_pixels or check.collapsed:
             return check
@@ -240,19 +246,22 @@ class DepthRangeEstimator:
         self._highs.append(float(hi))
         self._scene_depth = float(med)
         self.updates += 1
-        return MapCheck(True, check.confident_fraction, check.near_fraction, check.far_fraction, False,
-                        check.saturation_fraction)
+        return dataclasses.replace(check, updated=True)
 
-    def _check(self, values: np.ndarray, n_valid: int, used_range: tuple[float, float] | None) -> MapCheck:
+    def _check(self, values: np.ndarray, all_valid: np.ndarray, used_range: tuple[float, float] | None) -> MapCheck:
+        """Saturation on the confident pixels, or on every valid pixel when too few are confident."""
         cfg = self.config
+        n_valid = int(all_valid.size)
         confident = values.size / n_valid if n_valid else float("nan")
         near = far = float("nan")
-        if used_range is not None and values.size:
+        counted = values if values.size >= cfg.min_valid_pixels else all_valid
+        if used_range is not None and counted.size:
             band = cfg.saturation_band
-            near = float(np.mean(values <= used_range[0] * (1.0 + band)))
-            far = float(np.mean(values >= used_range[1] * (1.0 - band)))
+            near = float(np.mean(counted <= used_range[0] * (1.0 + band)))
+            far = float(np.mean(counted >= used_range[1] * (1.0 - band)))
         collapsed = bool(n_valid == 0 or confident < cfg.collapse_fraction)
-        return MapCheck(False, confident, near, far, collapsed, cfg.saturation_fraction)
+        return MapCheck(False, confident, near, far, collapsed, cfg.saturation_fraction,
+                        counted is values)
 
     def _push(self, check: MapCheck) -> None:
         """Move the bounds out after a saturated or collapsed map; relax them after a good one."""

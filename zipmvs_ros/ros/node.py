@@ -529,7 +529,8 @@ class ZipMVSBase:
             self._out.inc("depth_saturated")
             far = check.saturated_far
             frac, bound = (check.far_fraction, d_max) if far else (check.near_fraction, d_min)
-            self._saturation = (f"{frac:.0%} of confident pixels within 2 % of the {'far' if far else 'near'} "
+            which = "confident pixels" if check.confident_only else "pixels (few are confident)"
+            self._saturation = (f"{frac:.0%} of {which} within 2 % of the {'far' if far else 'near'} "
                                 f"bound {bound:.4g} m of {d_min:.4g}..{d_max:.4g} m")
             advice = (f"the scene reaches beyond it: {'raise depth.max' if far else 'lower depth.min'} or use "
                       "depth.mode auto" if mode == "fixed" else "that bound moves out for the next maps")
