@@ -210,3 +210,31 @@ class TestCliErrors:
         with pytest.raises(SystemExit) as exc:
             main(["--synthetic-heldout", "1", *bad])
         assert exc.value.code == 2
+
+
+def test_cli_middlebury_native_and_sevenscenes(tmp_path: Path, shared_data: Path) -> None:
+    """Real photographs at their native size: every GT-valid pixel scored, per-scene groups."""
+    root = shared_data / "middlebury_eval3_q"
+    seq = shared_data / "sevenscenes_seq"
+    if not root.exists() or not seq.exists():
+        pytest.skip("middlebury_eval3_q / sevenscenes_seq not in ../shared/data")
+    out = tmp_path / "eval.json"
+    rc = main(["--middlebury", str(root), "--middlebury-scenes", "ArtL", "--sevenscenes", str(seq),
+               "--sevenscenes-frames", "1", "--views", "3", "--threads", "1", "--json", str(out)])
+    assert rc == 0
+    summary = json.loads(out.read_text())
+    scenes = {s["key"]: s for s in summary["scenes"]}
+    art = scenes["middlebury/ArtL"]
+    assert art["hw"][0] >= 264 and art["hw"][1] >= 336  # native (277x347), not a fixed size
+    assert 0.2 < art["within_2pct"] <= 1.0  # the shipped weights find ArtL's depth on a fair share
+    assert "middlebury/ArtL" in summary["aggregate"] and "sevenscenes" in summary["aggregate"]
+    assert summary["settings"]["size"] == "native"
+
+
+def test_cli_bad_real_data_args(tmp_path: Path, shared_data: Path) -> None:
+    root = shared_data / "middlebury_eval3_q"
+    if not root.exists():
+        pytest.skip("middlebury_eval3_q not in ../shared/data")
+    assert main(["--middlebury", str(root), "--middlebury-scenes", "NoSuchScene"]) != 0
+    with pytest.raises(SystemExit):
+        main(["--synthetic-heldout", "1", "--size", "native"])

@@ -1,6 +1,8 @@
-"""zipmvs-eval: depth accuracy of ZipMVS weights on the synthetic held-out split and MVSNet folders.
+"""zipmvs-eval: depth accuracy of ZipMVS weights on the synthetic held-out split, MVSNet folders,
+Middlebury 2014 stereo scenes (two views, left = reference) and 7-Scenes sequences.
 
-Every scene runs through :class:`core.pipeline.DepthEstimator` (the node's pipeline) at --size;
+Every scene runs through :class:`core.pipeline.DepthEstimator` (the node's pipeline) at --size
+(``native``: each scene at its own size; Middlebury and 7-Scenes default to native);
 the reference GT depth is brought to that size with nearest-neighbour resizing. Metrics come from
 :func:`training.metrics.depth_metrics`: mean absolute error (scene units, metres), abs rel, and
 the share of pixels within 1 %, 2 % and 5 % of GT, on all valid GT pixels and on the pixels whose
@@ -17,8 +19,14 @@ scene counts in proportion to its valid pixels (a space scene with a small objec
 MAE aggregated over families mixes metre scales (space scenes are tens of metres deep); abs rel
 and the within-x% shares are scale free.
 
+Middlebury: every scene under --middlebury (or --middlebury-scenes), depth bracket from the
+calibration's disparity range; all GT-valid pixels count, occluded ones included. 7-Scenes:
+--sevenscenes-frames references spread over the sequence's held-back last 20 % (the block
+zipmvs-train validates on), 5 views by default, sources by baseline and overlap.
+
 Example:
     zipmvs-eval --synthetic-heldout 20 --family all --size 256x320 --json eval.json --pictures eval_pics
+    zipmvs-eval --middlebury ../shared/data/middlebury_eval3_q --sevenscenes ../shared/data/sevenscenes_seq
 """
 from __future__ import annotations
 
@@ -37,7 +45,9 @@ import numpy as np
 from zipmvs_ros.errors import ConfigError, InputError, ZipMVSError
 from zipmvs_ros.core.frame import Frame
 from zipmvs_ros.core.preview import compose_preview, depth_panel, map_panel, robust_range, save_png
+from zipmvs_ros.data import middlebury_stereo
 from zipmvs_ros.data.mvsnet_format import load_view, open_scene, resize_nearest
+from zipmvs_ros.data.sevenscenes import load_view_set, open_sequence, split_positions
 from zipmvs_ros.data.synthetic import FAMILIES, HELDOUT_SEEDS, make_sample
 from zipmvs_ros.data.training_set import find_scenes
 from zipmvs_ros.data.view_set import ViewSet
@@ -138,6 +148,21 @@ def mvsnet_cases(root: str | Path, n_views: int) -> Iterator[EvalCase]:
             yield EvalCase(f"mvsnet/{folder.name}/{vid:08d}", "mvsnet", folder.name, frames, d_min, d_max)
     if not found:
         raise InputError(f"{root}: no view has GT depth (depth_gt/ or depth/ .pfm|.npy) and {n_views - 1} sources")
+
+
+def middlebury_cases(root: str | Path, names: Sequence[str] | None = None) -> Iterator[EvalCase]:
+    """The Middlebury stereo scenes under ``root`` (all, or ``names``) as two-view cases."""
+    yield from middlebury_stereo.load_scenes(root, list(names) if names else None)
+
+
+def sevenscenes_cases(root: str | Path, count: int, n_views: int) -> Iterator[EvalCase]:
+    """``count`` references spread evenly over the held-back block of a 7-Scenes sequence."""
+    seq = open_sequence(root)
+    _, val = split_positions(len(seq.numbers))
+    if not 1 <= count <= len(val):
+        raise ConfigError(f"--sevenscenes-frames must be in 1..{len(val)}, got {count}")
+    for pos in np.linspace(val[0], val[-1], count).round().astype(int):
+        yield load_view_set(seq, int(pos), n_views)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -296,7 +321,15 @@ def build_parser() -> argparse.ArgumentParser:
                    help="synthetic family; 'all' runs the N seeds in every family, 'mixed' picks seed %% 3")
     p.add_argument("--mvsnet", type=Path, action="append", default=[], metavar="DIR",
                    help="MVSNet-layout scene folder (or folder of scenes) with GT depth; repeatable")
-    p.add_argument("--size", type=parse_size, default=(256, 320), help="inference size HxW (default 256x320)")
+    p.add_argument("--middlebury", type=Path, default=None, metavar="DIR",
+                   help="Middlebury 2014 stereo folder (MiddEval3 layout: scene folders with calib.txt)")
+    p.add_argument("--middlebury-scenes", default="", help="comma-separated scene names (default: all)")
+    p.add_argument("--sevenscenes", type=Path, default=None, metavar="DIR", help="7-Scenes sequence folder")
+    p.add_argument("--sevenscenes-frames", type=int, default=20,
+                   help="7-Scenes references from the held-back block (default 20)")
+    p.add_argument("--size", type=_parse_eval_size, default=None,
+                   help="inference size HxW or 'native' (default 256x320 for synthetic/MVSNet, native for "
+                        "Middlebury/7-Scenes)")
     p.add_argument("--views", type=int, default=5, help="views per depth map: reference + sources (default 5)")
     p.add_argument("--conf-threshold", type=float, default=0.5, help="confidence filter (default 0.5)")
     p.add_argument("--json", type=Path, default=None, metavar="OUT.json", help="write the summary here")
@@ -308,9 +341,17 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _parse_eval_size(text: str) -> tuple[int, int] | str:
+    return "native" if text.strip().lower() == "native" else parse_size(text)
+
+
 def _check_args(p: argparse.ArgumentParser, args: argparse.Namespace) -> None:
-    if args.synthetic_heldout <= 0 and not args.mvsnet:
-        p.error("nothing to evaluate: give --synthetic-heldout N and/or --mvsnet DIR")
+    if args.synthetic_heldout <= 0 and not args.mvsnet and args.middlebury is None and args.sevenscenes is None:
+        p.error("nothing to evaluate: give --synthetic-heldout N, --mvsnet DIR, --middlebury DIR and/or --sevenscenes DIR")
+    if args.size is None:
+        args.size = "native" if args.synthetic_heldout <= 0 and not args.mvsnet else (256, 320)
+    if args.size == "native" and args.synthetic_heldout > 0:
+        p.error("--size native needs a render size for synthetic scenes: give HxW")
     if args.synthetic_heldout < 0:
         p.error("--synthetic-heldout must be >= 0")
     if args.views < 2:
@@ -342,7 +383,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     if args.threads > 0:
         torch.set_num_threads(args.threads)
     weights = _weights_info(args.weights)
-    estimator = DepthEstimator.from_weights(args.weights, device=args.device, inference_hw=args.size)
+    native = args.size == "native"
+    estimator = DepthEstimator.from_weights(args.weights, device=args.device, inference_hw=None if native else args.size)
     if args.pictures is not None:
         args.pictures.mkdir(parents=True, exist_ok=True)
 
@@ -351,6 +393,10 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             yield from synthetic_cases(args.synthetic_heldout, args.family, args.size, args.views)
         for folder in args.mvsnet:
             yield from mvsnet_cases(folder, args.views)
+        if args.middlebury is not None:
+            yield from middlebury_cases(args.middlebury, [n for n in args.middlebury_scenes.split(",") if n])
+        if args.sevenscenes is not None:
+            yield from sevenscenes_cases(args.sevenscenes, args.sevenscenes_frames, args.views)
 
     t_start = time.perf_counter()
     results: list[CaseResult] = []
@@ -373,7 +419,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     runtimes = [r.runtime_s for r in results]
     settings = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}
     settings["mvsnet"] = [str(p) for p in args.mvsnet]
-    settings["size"] = list(args.size)
+    settings["size"] = args.size if native else list(args.size)
+    for key in ("middlebury", "sevenscenes"):
+        settings[key] = None if getattr(args, key) is None else str(getattr(args, key))
     return {
         "settings": settings,
         "weights": weights,
@@ -408,7 +456,8 @@ def main(argv: list[str] | None = None) -> int:
         args.json.write_text(json.dumps(json_safe(summary), indent=2, allow_nan=False) + "\n")
         LOG.info("wrote %s", args.json)
     weights = summary["weights"]
-    print(f"weights {weights['path']} (step {weights['step']}), size {args.size[0]}x{args.size[1]}, "
+    size = "native" if args.size == "native" else f"{args.size[0]}x{args.size[1]}"
+    print(f"weights {weights['path']} (step {weights['step']}), size {size}, "
           f"{args.views} views, confidence > {args.conf_threshold:g}; pixel-weighted aggregates")
     print(format_table(summary["aggregate"]))
     return 0
@@ -419,6 +468,6 @@ if __name__ == "__main__":
 
 
 __all__ = [
-    "EvalCase", "CaseResult", "synthetic_cases", "mvsnet_cases", "score_case", "aggregate", "summarize",
+    "EvalCase", "CaseResult", "synthetic_cases", "mvsnet_cases", "middlebury_cases", "sevenscenes_cases", "score_case", "aggregate", "summarize",
     "error_picture", "format_table", "json_safe", "build_parser", "run", "main",
 ]
