@@ -14,6 +14,7 @@ setup(
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
         (f"share/{PACKAGE}/config", glob("config/*")),
+        (f"share/{PACKAGE}/launch", glob("launch/*.launch.py")),
     ],
     python_requires=">=3.10",
     # torch is installed by the Makefile (TORCH_SPEC) or by the platform (Jetson wheels),
@@ -53,6 +54,8 @@ setup(
             "zipmvs-reconstruct = zipmvs_ros.tools.reconstruct:main",
             "zipmvs-node = zipmvs_ros.ros.node:main",
             "zipmvs_node = zipmvs_ros.ros.node:main",
+            "zipmvs-lifecycle-node = zipmvs_ros.ros.node_lifecycle:main",
+            "zipmvs_lifecycle_node = zipmvs_ros.ros.node_lifecycle:main",
         ],
     },
 )
