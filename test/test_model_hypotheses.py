@@ -70,3 +70,18 @@ def test_confidence_sums_three_nearest_hypotheses() -> None:
     depth2 = torch.tensor(1.05).view(1, 1, 1, 1)
     conf2 = hypothesis_confidence(prob, hyp, depth2, neighbours=3)
     assert torch.allclose(conf2, torch.tensor(0.1 + 0.2 + 0.3).view(1, 1, 1, 1))
+
+
+def test_fixed_spacing_is_a_uniform_band_independent_of_confidence() -> None:
+    """The ablation's DDR: uniform inverse-depth offsets at the initial theta, no ARNet."""
+    from zipmvs_ros.model.hypotheses import DifferentiableDepthRange
+
+    ddr = DifferentiableDepthRange(4, 0.05, 0.5, 5.0, spacing="fixed")
+    depth = torch.full((1, 1, 3, 4), 2.0)
+    d_min, d_max = torch.tensor([1.0]), torch.tensor([10.0])
+    hyp_lo, coeff = ddr(depth, torch.zeros_like(depth), d_min, d_max)
+    hyp_hi, _ = ddr(depth, torch.ones_like(depth), d_min, d_max)
+    assert torch.equal(hyp_lo, hyp_hi) and torch.equal(coeff, torch.ones_like(coeff))
+    inv = 1.0 / hyp_lo[0, :, 0, 0]
+    step = 0.05 * (1.0 - 0.1) * 2.0 / 3.0  # theta * (1/d_min - 1/d_max) * (2 / (n - 1))
+    assert torch.allclose(inv[:-1] - inv[1:], torch.full((3,), -step), atol=1e-6)

@@ -57,3 +57,27 @@ def test_train_validate_export_and_resume(tmp_path: Path) -> None:
     assert again.step == 2 and again.best_score == best["score"]
     again.run(progress=False)
     assert again.step == 3
+
+
+def test_ablation_initialises_from_full_weights(tmp_path: Path) -> None:
+    """A no-GDS model starts from full-model weights (GDS parameters ignored); a model with
+    parameters the weights lack is refused."""
+    import pytest
+
+    from zipmvs_ros.errors import CheckpointError
+    from zipmvs_ros.model.checkpoint import save_checkpoint
+    from zipmvs_ros.model.config import ZipMVSConfig
+    from zipmvs_ros.model.zipmvs import ZipMVS
+
+    items = _items([1, 2], 2)
+    settings = TrainSettings(steps=1, batch_size=2, workers=0)
+    full = ZipMVS()
+    save_checkpoint(tmp_path / "full.pt", full)
+    ablated = Trainer(tmp_path / "a", items, None, settings, model_config=ZipMVSConfig(use_gds=False),
+                      init_weights=tmp_path / "full.pt")
+    kept = ablated.model.state_dict()
+    assert not any(k.startswith("gds.") for k in kept)
+    assert all(torch.equal(v, full.state_dict()[k]) for k, v in kept.items())
+    save_checkpoint(tmp_path / "small.pt", ZipMVS(ZipMVSConfig(use_gds=False)))
+    with pytest.raises(CheckpointError, match="lacks"):
+        Trainer(tmp_path / "b", items, None, settings, init_weights=tmp_path / "small.pt")

@@ -11,6 +11,7 @@ from typing import Any
 from zipmvs_ros.errors import ConfigError
 
 GROUP_REDUCTIONS = ("mean", "keep")
+DDR_SPACINGS: tuple[str, ...] = ("adaptive", "fixed")
 SOURCE_FEATURE_MODES = ("cache", "offload", "recompute")
 
 
@@ -31,6 +32,9 @@ class ZipMVSConfig:
     group_reduction: str = "mean"
     # DDR: initial learnable interval scale theta at levels 2, 1 and the clamp of ARNet's output.
     theta_init: tuple[float, float] = (0.05, 0.02)
+    # "adaptive": the paper's DDR (Central-Densely offsets scaled by the learned theta and
+    # ARNet's per-pixel A); "fixed": uniform offsets at the initial theta, A = 1 (the ablation).
+    ddr_spacing: str = "adaptive"
     zeta_min: float = 0.5
     zeta_max: float = 5.0
     # GDS: directions and radius (pixels at that level) at levels 2, 1; samples per direction.
@@ -68,6 +72,8 @@ class ZipMVSConfig:
             raise ConfigError("coarse_hypotheses must be >= 2")
         if any(n < 2 for n in self.ddr_hypotheses):
             raise ConfigError("ddr_hypotheses must be >= 2 per level")
+        if self.ddr_spacing not in DDR_SPACINGS:
+            raise ConfigError(f"ddr_spacing must be one of {DDR_SPACINGS}")
         if self.group_reduction not in GROUP_REDUCTIONS:
             raise ConfigError(f"group_reduction must be one of {GROUP_REDUCTIONS}")
         if self.source_features not in SOURCE_FEATURE_MODES:

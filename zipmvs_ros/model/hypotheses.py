@@ -66,14 +66,20 @@ class DifferentiableDepthRange(nn.Module):
 
     inverse d_s = 1 / U(D_{l+1}) + theta_l * (1/d_min - 1/d_max) * A_l * o_s, clamped to the
     inverse range so every hypothesis lies in [d_min, d_max].
+
+    With ``spacing="fixed"`` (the ablation) the offsets are uniform in [-1, 1], A_l = 1 and theta
+    stays at its initial value: a fixed-width band around the previous depth.
     """
 
-    def __init__(self, num: int, theta_init: float, zeta_min: float, zeta_max: float) -> None:
+    def __init__(self, num: int, theta_init: float, zeta_min: float, zeta_max: float, spacing: str = "adaptive") -> None:
         super().__init__()
         self.num = num
+        self.spacing = spacing
         self.theta = nn.Parameter(torch.tensor(float(theta_init)))
+        self.theta_init = float(theta_init)
         self.arnet = ARNet(zeta_min, zeta_max)
-        self.register_buffer("offsets", central_dense_offsets(num), persistent=False)
+        offsets = central_dense_offsets(num) if spacing == "adaptive" else torch.linspace(-1.0, 1.0, num)
+        self.register_buffer("offsets", offsets, persistent=False)
 
     def forward(
         self,
@@ -90,11 +96,14 @@ class DifferentiableDepthRange(nn.Module):
         Returns:
             hypotheses (B, n, H, W) depths, and the coefficient map A (B, 1, H, W).
         """
-        coeff = self.arnet(confidence_up)
+        if self.spacing == "adaptive":
+            coeff, theta = self.arnet(confidence_up), self.theta
+        else:
+            coeff, theta = torch.ones_like(confidence_up), torch.tensor(self.theta_init, dtype=depth_up.dtype)
         inv_near = _bcast(1.0 / d_min, 4)
         inv_far = _bcast(1.0 / d_max, 4)
         inv_center = 1.0 / depth_up.clamp_min(1e-6)
         offsets = self.offsets.to(depth_up.dtype).reshape(1, -1, 1, 1)
-        inv = inv_center + self.theta * (inv_near - inv_far) * coeff * offsets
+        inv = inv_center + theta * (inv_near - inv_far) * coeff * offsets
         inv = torch.maximum(torch.minimum(inv, inv_near), inv_far)
         return 1.0 / inv, coeff

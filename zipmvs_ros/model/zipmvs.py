@@ -110,7 +110,7 @@ class ZipMVS(nn.Module):
         self.ddr = nn.ModuleDict(
             {
                 str(lvl): DifferentiableDepthRange(
-                    cfg.ddr_hypotheses[2 - lvl], cfg.theta_init[2 - lvl], cfg.zeta_min, cfg.zeta_max
+                    cfg.ddr_hypotheses[2 - lvl], cfg.theta_init[2 - lvl], cfg.zeta_min, cfg.zeta_max, cfg.ddr_spacing
                 )
                 for lvl in (2, 1)
             }

@@ -34,6 +34,7 @@ from zipmvs_ros.data.training_set import (
 )
 from zipmvs_ros.errors import ConfigError, ZipMVSError
 from zipmvs_ros.model.checkpoint import load_model, save_checkpoint
+from zipmvs_ros.model.config import ZipMVSConfig
 from zipmvs_ros.tools.cli_common import fail, parse_size, setup_logging
 from zipmvs_ros.training.sample_cache import CachedDataset
 from zipmvs_ros.training.trainer import Trainer, TrainSettings
@@ -95,6 +96,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--val-size", type=parse_size, default=None,
                    help="size of the synthetic validation scenes (default: --crop or --size)")
     p.add_argument("--validate-every", type=int, default=0, help="steps between validations (0: once per scaled epoch)")
+    p.add_argument("--no-gds", action="store_true", help="ablation: the network without GDS (use_gds=False)")
+    p.add_argument("--ddr-spacing", choices=("adaptive", "fixed"), default="adaptive",
+                   help="ablation: 'fixed' replaces DDR's learned spacing by a fixed uniform band")
     p.add_argument("--export-best", type=Path, default=None,
                    help="copy the best-validating weights here whenever they improve")
     p.add_argument("--cache-dir", type=Path, default=None, help="where rendered samples are kept (default RUN_DIR/cache)")
@@ -201,8 +205,9 @@ def main(argv: list[str] | None = None) -> int:
             "views": args.views,
             "mvsnet": [str(p) for p in args.mvsnet],
         }
-        trainer = Trainer(args.run_dir, train, val or None, settings, init_weights=args.init, metadata=metadata,
-                          export_best=args.export_best)
+        config = ZipMVSConfig(use_gds=not args.no_gds, ddr_spacing=args.ddr_spacing)
+        trainer = Trainer(args.run_dir, train, val or None, settings, model_config=config, init_weights=args.init,
+                          metadata=metadata, export_best=args.export_best)
         metrics = trainer.run(progress=not args.no_progress)
         if args.export is not None:
             model = load_model(args.run_dir / "checkpoint.pt")

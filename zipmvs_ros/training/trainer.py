@@ -144,12 +144,21 @@ class Trainer:
         if ckpt.is_file():
             self._resume(ckpt)
         elif init_weights is not None:
-            payload = read_checkpoint(init_weights)
-            self.model.load_state_dict(payload["state_dict"], strict=True)
-            LOG.info("initialised from %s", init_weights)
+            self._initialise(init_weights)
         (self.run_dir / "settings.json").write_text(
             json.dumps({"settings": asdict(settings), "model": self.model.config.to_dict(), "metadata": self.metadata}, indent=2)
         )
+
+    def _initialise(self, path: str | Path) -> None:
+        """Start from another run's weights. Parameters of blocks this config drops (e.g. GDS
+        for an ablation) are ignored; a parameter the weights lack is an error."""
+        state = read_checkpoint(path)["state_dict"]
+        result = self.model.load_state_dict(state, strict=False)
+        if result.missing_keys:
+            raise CheckpointError(f"{path} lacks {len(result.missing_keys)} parameters of this model, e.g. {result.missing_keys[0]}")
+        if result.unexpected_keys:
+            LOG.info("initialising from %s without %d parameters of dropped blocks", path, len(result.unexpected_keys))
+        LOG.info("initialised from %s", path)
 
     def _resume(self, path: Path) -> None:
         payload = read_checkpoint(path)
