@@ -49,6 +49,7 @@ setup(
             "zipmvs-plot-training = zipmvs_ros.tools.plot_training:main",
             "zipmvs-middlebury-demo = zipmvs_ros.tools.middlebury_demo:main",
             "zipmvs-eval = zipmvs_ros.tools.evaluate:main",
+            "zipmvs-gds-report = zipmvs_ros.tools.gds_report:main",
             "zipmvs-make-bag = zipmvs_ros.tools.make_bag:main",
             "zipmvs-replay = zipmvs_ros.tools.replay:main",
             "zipmvs-reconstruct = zipmvs_ros.tools.reconstruct:main",
