@@ -94,7 +94,10 @@ def group_correlation(ref_feature: torch.Tensor, warped: torch.Tensor, groups: i
         (B, G, D, H, W).
     """
     b, c, d, h, w = warped.shape
-    ref = ref_feature.view(b, groups, c // groups, 1, h, w)
+    # The pyramid's maps are channels-last on CPU; broadcasting one against the contiguous
+    # volume makes the product (and its backward) walk memory out of order, about twice as
+    # slow as a contiguous copy of the small (B, C, H, W) reference.
+    ref = ref_feature.contiguous().view(b, groups, c // groups, 1, h, w)
     grouped = warped.view(b, groups, c // groups, d, h, w)
     # Without autograd the warped chunk is a temporary: multiply in place (no new allocation).
     product = grouped * ref if torch.is_grad_enabled() else grouped.mul_(ref)
