@@ -58,7 +58,7 @@ def _facts(**kw: object) -> SilenceFacts:
     ({"images": 5, "posed_frames": 5}, "no keyframe admitted from 5 posed frame(s): motion below threshold, the "
                                        "camera moved 0.004 x the scene depth 12 m (needs > 0.05) and turned 0.2 deg"),
     ({"images": 5, "posed_frames": 5, "keyframes": 2, "keyframes_without_sources": 2},
-     "2 keyframe(s) had fewer than 1 usable source view(s) (best view score 3e-06, needs > 0.001"),
+     "2 keyframe(s) had fewer than 1 usable source view(s) (best view score 3e-06 at the scene depth 12 m, needs > 0.001"),
     ({"images": 5, "depth_saturated": 1}, "1 depth map(s) saturated at the range bounds (45% of confident"),
     ({"images": 5, "dropped_newest_wins": 3}, "inference is slower than input: 3 keyframe(s) dropped (newest wins), "
                                               "inference median 0.8 s"),
@@ -73,6 +73,8 @@ def test_silence_reason_fallbacks() -> None:
     assert "inference running for 3.0 s" in silence_reasons({"images": 2, "keyframes": 2}, _facts(worker_busy_s=3.0))[0]
     text = silence_reasons({"images": 2, "poses": 0}, _facts(images_waiting=2))[0]
     assert "2 image(s) waiting up to 1 s for a pose on /cam/pose" in text
+    text = silence_reasons({"images": 1, "keyframes_without_sources": 1}, _facts(best_source_score=float("nan")))[0]
+    assert "no earlier keyframe to pair with" in text
 
 
 def test_silence_monitor_windows() -> None:

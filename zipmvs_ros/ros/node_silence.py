@@ -91,9 +91,12 @@ def silence_reasons(delta: Mapping[str, int], facts: SilenceFacts) -> list[str]:
                    f"{facts.min_translation_ratio:g}) and turned {facts.rotation_deg:.3g} deg (needs > "
                    f"{facts.min_rotation_deg:g}) since the last keyframe")
     if get("keyframes_without_sources", 0):
+        score = ("no earlier keyframe to pair with" if facts.best_source_score != facts.best_source_score else
+                 f"best view score {facts.best_source_score:.3g} at the scene depth {facts.scene_depth:.3g} m, "
+                 f"needs > {facts.min_score:g}")
         out.append(f"{d['keyframes_without_sources']} keyframe(s) had fewer than {facts.min_sources} usable source "
-                   f"view(s) (best view score {facts.best_source_score:.3g}, needs > {facts.min_score:g}; "
-                   "the camera needs a baseline that sees the same scene)")
+                   f"view(s) ({score}; the camera needs a baseline that sees the same scene, and a scene depth "
+                   "far from the true one, e.g. from a wrong fixed depth range, scores every view 0)")
     if get("depth_saturated", 0):
         out.append(f"{d['depth_saturated']} depth map(s) saturated at the range bounds ({facts.saturation})")
     if get("dropped_newest_wins", 0):

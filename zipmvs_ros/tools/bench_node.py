@@ -4,9 +4,13 @@ Starts ``zipmvs_node`` and ``zipmvs-replay --loop`` as child processes and liste
 image and the depth output in this process. Latency is the time from an image's arrival here to
 the arrival of the depth map with the same stamp (both on this process's clock, so it includes
 DDS transport both ways). The node's resident memory is read from /proc every few seconds; drops
-come from the node's /diagnostics. Example (the space bag is recorded at 5 Hz)::
+come from the node's /diagnostics. When the bag has a ground-truth depth topic, each depth map is
+compared with the GT of its stamp (nearest-resized): share of GT pixels within 2 % and 10 %, median
+relative error. The node runs with the params file as it is (no depth range given: the shipped
+``depth.mode: auto`` finds it); ``--recorded-range`` passes the bag's recorded range instead.
+Example (the shipped bags are recorded at 5 Hz)::
 
-    zipmvs-bench-node --bag bags/space_flyaround --duration 150 --inference-hw 256x320
+    zipmvs-bench-node --bag bags/space_flyaround --duration 60 --json space.json
 
 Children run with ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST and, unless ROS_DOMAIN_ID is set, a
 domain derived from this process id, so a benchmark never talks to the network.
@@ -46,6 +50,11 @@ class BenchReport:
     latency_median_s: float = float("nan")
     latency_p90_s: float = float("nan")
     latency_max_s: float = float("nan")
+    depth_share_of_images: float = float("nan")
+    gt_maps: int = 0
+    gt_within_2pct: float = float("nan")
+    gt_within_10pct: float = float("nan")
+    gt_median_rel_error: float = float("nan")
     node_diagnostics: dict[str, str] = field(default_factory=dict)
     rss_samples: list[tuple[float, float]] = field(default_factory=list)  # (t since start, MB)
     rss_first_quarter_mb: float = float("nan")
@@ -64,8 +73,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--params-file", type=Path, default=repo / "config" / "zipmvs.yaml")
     p.add_argument("-p", "--param", action="append", default=[], metavar="NAME:=VALUE",
                    help="extra node parameter override (repeatable)")
-    p.add_argument("--depth-margin", type=float, default=0.2,
-                   help="depth range = the bag's recorded range widened by this (default 0.2)")
+    p.add_argument("--recorded-range", action="store_true",
+                   help="pass the bag's recorded depth range (widened by --depth-margin) as depth.min/max")
+    p.add_argument("--depth-margin", type=float, default=0.2, help="widening of --recorded-range (default 0.2)")
+    p.add_argument("--gt-topic", default="/camera/depth_gt", help="ground-truth depth topic of the bag")
     p.add_argument("--json", type=Path, default=None, help="also write the report as JSON here")
     p.add_argument("--start-timeout", type=float, default=120.0, help="seconds to wait for the node")
     p.add_argument("-v", "--verbose", action="store_true")
@@ -108,6 +119,25 @@ def depth_range_overrides(bag: Path, margin: float) -> list[str]:
     return ["-p", f"depth.min:={lo:.6g}", "-p", f"depth.max:={hi:.6g}"]
 
 
+def gt_agreement(depth_hw: np.ndarray, gt_HW: np.ndarray) -> tuple[float, float, float]:
+    """(share within 2 %, share within 10 %, median relative error) of a depth map against GT.
+
+    Args:
+        depth_hw: (h, w) estimated z-depth, NaN invalid.
+        gt_HW: (H, W) ground-truth z-depth, NaN / <= 0 invalid; nearest-resized to (h, w).
+    """
+    import cv2
+
+    h, w = depth_hw.shape
+    gt = cv2.resize(np.asarray(gt_HW, np.float32), (w, h), interpolation=cv2.INTER_NEAREST)
+    valid = np.isfinite(gt) & (gt > 0)
+    if not valid.any():
+        return float("nan"), float("nan"), float("nan")
+    d = np.where(np.isfinite(depth_hw), depth_hw, np.inf)[valid]
+    rel = np.abs(d - gt[valid]) / gt[valid]
+    return float(np.mean(rel <= 0.02)), float(np.mean(rel <= 0.10)), float(np.median(rel))
+
+
 def _stop(proc: subprocess.Popen, timeout_s: float = 30.0) -> int | None:
     if proc.poll() is None:
         proc.send_signal(signal.SIGTERM)
@@ -130,16 +160,17 @@ def run(args: argparse.Namespace) -> BenchReport:
     from sensor_msgs.msg import Image
 
     from zipmvs_ros.ros.conversions import stamp_to_ns
+    from zipmvs_ros.ros.images import image_to_depth
 
     hw = f"{args.inference_hw[0]}x{args.inference_hw[1]}" if args.inference_hw else "planner"
     report = BenchReport(str(args.bag), args.duration, args.rate, hw)
     node_cmd = [sys.executable, "-m", "zipmvs_ros.ros.node", "--ros-args", "-r", f"__ns:={NS}",
                 "--params-file", str(args.params_file), "-r", "image:=/camera/image_raw",
-                "-r", "camera_info:=/camera/camera_info", "-r", "pose:=/camera/pose",
-                "-p", "input_qos.reliability:=reliable", "-p", "output_qos.depth:=10"]
+                "-r", "camera_info:=/camera/camera_info", "-r", "pose:=/camera/pose"]
     if args.inference_hw:
         node_cmd += ["-p", f"model.inference_hw:=[{args.inference_hw[0]},{args.inference_hw[1]}]"]
-    node_cmd += depth_range_overrides(args.bag, args.depth_margin)
+    if args.recorded_range:
+        node_cmd += depth_range_overrides(args.bag, args.depth_margin)
     for override in args.param:
         node_cmd += ["-p", override]
     LOG.info("ROS domain %s (localhost only); node: %s", env["ROS_DOMAIN_ID"], " ".join(node_cmd[3:]))
@@ -152,6 +183,8 @@ def run(args: argparse.Namespace) -> BenchReport:
     image_arrival: dict[int, float] = {}
     latencies: list[float] = []
     diag: dict[str, str] = {}
+    gt_by_stamp: dict[int, np.ndarray] = {}
+    agreement: list[tuple[float, float, float]] = []
 
     def on_image(msg: Image) -> None:
         report.images_received += 1
@@ -161,9 +194,18 @@ def run(args: argparse.Namespace) -> BenchReport:
 
     def on_depth(msg: Image) -> None:
         report.depth_received += 1
-        t_img = image_arrival.get(stamp_to_ns(msg.header.stamp))
+        stamp = stamp_to_ns(msg.header.stamp)
+        t_img = image_arrival.get(stamp)
         if t_img is not None:
             latencies.append(time.monotonic() - t_img)
+        gt = gt_by_stamp.get(stamp)
+        if gt is not None:
+            agreement.append(gt_agreement(image_to_depth(msg), gt))
+
+    def on_gt(msg: Image) -> None:
+        gt_by_stamp[stamp_to_ns(msg.header.stamp)] = image_to_depth(msg)
+        if len(gt_by_stamp) > 100:  # bounded: a looping bag repeats stamps anyway
+            gt_by_stamp.pop(next(iter(gt_by_stamp)))
 
     def on_diag(msg: DiagnosticArray) -> None:
         for st in msg.status:
@@ -174,6 +216,7 @@ def run(args: argparse.Namespace) -> BenchReport:
     reliable = QoSProfile(depth=20, reliability=ReliabilityPolicy.RELIABLE)
     listener.create_subscription(Image, "/camera/image_raw", on_image, reliable)
     listener.create_subscription(Image, f"{NS}/depth", on_depth, reliable)
+    listener.create_subscription(Image, args.gt_topic, on_gt, reliable)
     listener.create_subscription(DiagnosticArray, "/diagnostics", on_diag, QoSProfile(depth=20))
 
     node = subprocess.Popen(node_cmd, env=env)
@@ -214,6 +257,13 @@ def run(args: argparse.Namespace) -> BenchReport:
         report.latency_median_s = round(float(np.median(lat)), 3)
         report.latency_p90_s = round(float(np.percentile(lat, 90)), 3)
         report.latency_max_s = round(float(lat.max()), 3)
+    if report.images_received:
+        report.depth_share_of_images = round(report.depth_received / report.images_received, 3)
+    if agreement:
+        arr = np.asarray(agreement)
+        report.gt_maps = len(agreement)
+        report.gt_within_2pct, report.gt_within_10pct, report.gt_median_rel_error = (
+            round(float(x), 3) for x in np.median(arr, axis=0))
     rss = [m for _, m in report.rss_samples if np.isfinite(m)]
     if len(rss) >= 4:
         q = len(rss) // 4
@@ -225,12 +275,16 @@ def run(args: argparse.Namespace) -> BenchReport:
 
 def format_report(r: BenchReport) -> str:
     d = r.node_diagnostics
-    keys = ("device", "inference_hw", "images", "keyframes", "jobs_submitted", "dropped_newest_wins",
+    keys = ("device", "inference_hw", "depth_range_m", "depth_range_source", "feature_ranges", "images", "keyframes",
+            "jobs_submitted", "dropped_newest_wins", "depth_saturated", "confidence_collapsed", "silent_windows",
             "jobs_processed", "dropped_no_pose", "dropped_duplicate", "time_resets", "inference_median_s",
             "latency_median_s", "latency_p90_s", "max_rss_mb")
     lines = [
         f"bag {r.bag} at rate {r.rate:g} for {r.duration_s:g} s, inference {r.inference_hw}",
-        f"images received {r.images_received}, depth maps received {r.depth_received}",
+        f"images received {r.images_received}, depth maps received {r.depth_received} "
+        f"(share {r.depth_share_of_images})",
+        f"GT agreement over {r.gt_maps} maps (median): within 2 % {r.gt_within_2pct}, within 10 % "
+        f"{r.gt_within_10pct}, median relative error {r.gt_median_rel_error}",
         f"latency image arrival -> depth arrival: median {r.latency_median_s} s, p90 {r.latency_p90_s} s, "
         f"max {r.latency_max_s} s",
         f"node RSS: first quarter {r.rss_first_quarter_mb} MB, last quarter {r.rss_last_quarter_mb} MB, "
