@@ -44,6 +44,7 @@ setup(
             "zipmvs-bench = zipmvs_ros.tools.bench:main",
             "zipmvs-export = zipmvs_ros.tools.export:main",
             "zipmvs-bench-node = zipmvs_ros.tools.bench_node:main",
+            "zipmvs-bench-train = zipmvs_ros.tools.bench_train:main",
             "zipmvs-train = zipmvs_ros.tools.train:main",
             "zipmvs-gpu-suite = zipmvs_ros.tools.gpu_suite:main",
             "zipmvs-plot-training = zipmvs_ros.tools.plot_training:main",

@@ -26,3 +26,36 @@ def test_report_on_one_scene() -> None:
         assert stats["moved"] >= 0 and stats["spec_abs_rel"] >= 0 and stats["input_abs_rel"] >= 0
     with pytest.raises(ConfigError, match="no GDS"):
         speculator_report(ZipMVS(ZipMVSConfig(use_gds=False)), [item])
+
+
+def test_speculation_terms_supervise_the_best_candidate() -> None:
+    from zipmvs_ros.training.loss import speculation_terms
+
+    gt = torch.full((1, 4, 4), 2.0)
+    mask = torch.ones(1, 4, 4, dtype=torch.bool)
+    cands = torch.stack([torch.full((4, 4), 1.0), torch.full((4, 4), 2.2), torch.full((4, 4), 3.0)])[None].requires_grad_()
+    logits = torch.zeros(1, 3, 4, 4, requires_grad=True)
+    best, choice = speculation_terms(cands, torch.softmax(logits, dim=1), gt, mask)
+    assert float(best) == pytest.approx(0.1)  # |2.2 - 2| / 2, the nearest candidate
+    assert float(choice) == pytest.approx(float(torch.log(torch.tensor(3.0))))  # uniform over 3
+    (best + choice).backward()
+    assert float(cands.grad[0, 1].abs().sum()) > 0 and float(cands.grad[0, [0, 2]].abs().sum()) == 0
+    assert float(logits.grad[0, 1].mean()) < 0 < float(logits.grad[0, 0].mean())  # raises the winner's score
+
+
+def test_training_loss_has_the_speculation_terms() -> None:
+    from zipmvs_ros.training.loss import LossWeights, zipmvs_loss
+
+    torch.manual_seed(0)
+    s = make_sample(8, "object", (64, 80), 3)
+    item = frames_to_item(s.frames, s.depth_min, s.depth_max)
+    model = ZipMVS().train()
+    b = {k: v.unsqueeze(0) for k, v in item.items()}
+    out = model(b["images"], b["intrinsics"], b["world_T_cam"].double(), b["depth_min"], b["depth_max"])
+    assert "speculative2_best" not in zipmvs_loss(out, b["depth_gt"], b["mask"])[1]  # off by default
+    loss, terms = zipmvs_loss(out, b["depth_gt"], b["mask"], LossWeights(speculative_best=0.5, speculative_choice=0.1))
+    for level in (2, 1):
+        assert terms[f"speculative{level}_best"] <= terms[f"speculative{level}"] + 1e-6
+        assert terms[f"speculative{level}_choice"] > 0
+    loss.backward()
+    assert model.gds["2"].head[-1].weight.grad.abs().sum() > 0

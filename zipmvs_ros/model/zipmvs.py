@@ -71,6 +71,8 @@ class LevelOutput:
         probability: (B, D, h, w).
         speculative: (B, 1, h, w) GDS depth (levels 2, 1 with GDS on), else None.
         range_coefficient: (B, 1, h, w) ARNet's A_l (levels 2, 1), else None.
+        speculative_candidates: (B, K, h, w) GDS's per-direction candidate depths, else None.
+        speculative_probability: (B, K, h, w) GDS's direction probabilities, else None.
     """
 
     depth: torch.Tensor
@@ -79,6 +81,8 @@ class LevelOutput:
     probability: torch.Tensor
     speculative: torch.Tensor | None = None
     range_coefficient: torch.Tensor | None = None
+    speculative_candidates: torch.Tensor | None = None
+    speculative_probability: torch.Tensor | None = None
 
 
 @dataclass
@@ -256,16 +260,16 @@ class ZipMVS(nn.Module):
             depth_up = F.interpolate(depth, size=size, mode="bilinear", align_corners=False)
             conf_up = F.interpolate(conf, size=size, mode="bilinear", align_corners=False)
             hyp, coeff = self.ddr[str(level)](depth_up, conf_up, d_min, d_max)
-            spec = None
+            spec = candidates = direction_prob = None
             if cfg.use_gds:
-                spec, _, _ = self.gds[str(level)](feat, depth_up, d_min, d_max)
+                spec, candidates, direction_prob = self.gds[str(level)](feat, depth_up, d_min, d_max)
                 hyp = torch.cat([hyp, spec], dim=1)
             hyp = hyp.sort(dim=1).values
             cost, _ = self._aggregate(level, feat, hyp, src_features, Ks, src_T_ref, weights)
             src_features.release(level)
             depth, conf, prob = self._regress(level, cost, hyp)
             del cost
-            levels[level] = LevelOutput(depth, conf, hyp, prob, spec, coeff)
+            levels[level] = LevelOutput(depth, conf, hyp, prob, spec, coeff, candidates, direction_prob)
 
         # Source and reference features are no longer needed: free them before the
         # full-resolution refinement, where the forward's memory peaks.

@@ -36,6 +36,7 @@ from zipmvs_ros.errors import ConfigError, ZipMVSError
 from zipmvs_ros.model.checkpoint import load_model, save_checkpoint
 from zipmvs_ros.model.config import ZipMVSConfig
 from zipmvs_ros.tools.cli_common import fail, parse_size, setup_logging
+from zipmvs_ros.training.loss import LossWeights
 from zipmvs_ros.training.sample_cache import CachedDataset
 from zipmvs_ros.training.trainer import Trainer, TrainSettings
 
@@ -99,6 +100,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-gds", action="store_true", help="ablation: the network without GDS (use_gds=False)")
     p.add_argument("--ddr-spacing", choices=("adaptive", "fixed"), default="adaptive",
                    help="ablation: 'fixed' replaces DDR's learned spacing by a fixed uniform band")
+    p.add_argument("--gds-choice-loss", action="store_true",
+                   help="supervise GDS's best candidate per pixel and its direction choice (see training/loss.py)")
     p.add_argument("--export-best", type=Path, default=None,
                    help="copy the best-validating weights here whenever they improve")
     p.add_argument("--cache-dir", type=Path, default=None, help="where rendered samples are kept (default RUN_DIR/cache)")
@@ -192,6 +195,7 @@ def main(argv: list[str] | None = None) -> int:
             workers=args.workers,
             checkpoint_every=args.checkpoint_every,
             validate_every=args.validate_every,
+            loss_weights=LossWeights(speculative_best=0.5, speculative_choice=0.1) if args.gds_choice_loss else LossWeights(),
             part_weights=tuple(weights) if isinstance(train, ConcatDataset) else (),
         )
         metadata = {
@@ -203,6 +207,7 @@ def main(argv: list[str] | None = None) -> int:
             "train_scenes": args.train_scenes,
             "train_size": list(args.size),
             "views": args.views,
+            "gds_choice_loss": bool(args.gds_choice_loss),
             "mvsnet": [str(p) for p in args.mvsnet],
         }
         config = ZipMVSConfig(use_gds=not args.no_gds, ddr_spacing=args.ddr_spacing)

@@ -24,6 +24,11 @@ class LossWeights:
     speculative2: float = 0.5
     speculative1: float = 0.5
     refined: float = 2.0
+    #: GDS candidates: relative L1 of the best of the K direction candidates per pixel
+    #: (winner-takes-all), and cross-entropy of the direction scores against that winner
+    #: (0: off, the default; zipmvs-train --gds-choice-loss sets 0.5 and 0.1).
+    speculative_best: float = 0.0
+    speculative_choice: float = 0.0
 
 
 def _gt_at(depth_gt: torch.Tensor, mask: torch.Tensor, size: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
@@ -45,6 +50,34 @@ def relative_l1(pred: torch.Tensor, depth_gt: torch.Tensor, mask: torch.Tensor) 
     return err[m].mean()
 
 
+def speculation_terms(
+    candidates: torch.Tensor, probability: torch.Tensor, depth_gt: torch.Tensor, mask: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Multiple-choice losses of GDS's K candidates.
+
+    The speculated depth alone is supervised through a straight-through soft-argmax, which
+    pulls every candidate towards the same value: the candidates then collapse onto the input
+    depth. Supervising only the best candidate per pixel lets the directions specialise, and
+    the cross-entropy teaches the direction scores to pick it.
+
+    Args:
+        candidates, probability: (B, K, h, w) candidate depths and direction probabilities.
+        depth_gt, mask: (B, H, W) GT at the input resolution and its validity.
+
+    Returns:
+        (mean relative error of the best candidate, mean cross-entropy of the choice).
+    """
+    gt, m = _gt_at(depth_gt, mask, tuple(candidates.shape[2:]))
+    if not bool(m.any()):
+        zero = candidates.sum() * 0.0
+        return zero, zero
+    err = (candidates - gt).abs() / gt.clamp_min(1e-6)  # (B, K, h, w)
+    best_err, best = err.min(dim=1, keepdim=True)
+    log_p = torch.log(probability.clamp_min(1e-8))
+    choice = -torch.gather(log_p, 1, best)
+    return best_err[m].mean(), choice[m].mean()
+
+
 def zipmvs_loss(
     output: ZipMVSOutput, depth_gt: torch.Tensor, mask: torch.Tensor, weights: LossWeights | None = None
 ) -> tuple[torch.Tensor, dict[str, float]]:
@@ -63,8 +96,13 @@ def zipmvs_loss(
         "refined": (w.refined, relative_l1(output.depth, depth_gt, mask)),
     }
     for level, weight in ((2, w.speculative2), (1, w.speculative1)):
-        spec = output.levels[level].speculative
-        if spec is not None:
-            terms[f"speculative{level}"] = (weight, relative_l1(spec, depth_gt, mask))
+        lvl = output.levels[level]
+        if lvl.speculative is not None:
+            terms[f"speculative{level}"] = (weight, relative_l1(lvl.speculative, depth_gt, mask))
+        wta_on = w.speculative_best > 0 or w.speculative_choice > 0
+        if wta_on and lvl.speculative_candidates is not None and lvl.speculative_probability is not None:
+            best, choice = speculation_terms(lvl.speculative_candidates, lvl.speculative_probability, depth_gt, mask)
+            terms[f"speculative{level}_best"] = (w.speculative_best, best)
+            terms[f"speculative{level}_choice"] = (w.speculative_choice, choice)
     total = sum(weight * value for weight, value in terms.values())
     return total, {name: float(value.detach()) for name, (_, value) in terms.items()}
