@@ -14,10 +14,10 @@ from zipmvs_ros.model.checkpoint import load_model, read_checkpoint
 from zipmvs_ros.training.trainer import Trainer, TrainSettings, selection_score
 
 
-def _items(seeds: list[int], views: int) -> list[dict[str, torch.Tensor]]:
+def _items(seeds: list[int], views: int, hw: tuple[int, int] = (64, 80)) -> list[dict[str, torch.Tensor]]:
     out = []
     for seed in seeds:
-        s = make_sample(seed, "object", (64, 80), views)
+        s = make_sample(seed, "object", hw, views)
         out.append(frames_to_item(s.frames, s.depth_min, s.depth_max))
     return out
 
@@ -31,7 +31,8 @@ def test_train_validate_export_and_resume(tmp_path: Path) -> None:
     torch.set_num_threads(1)
     two_view, three_view = _items([1, 2], 2), _items([3, 4], 3)
     train = ConcatDataset([two_view, three_view])  # parts differ in view count: one part per batch
-    val = {"pairs": _items([5], 2), "triples": _items([6], 3)}
+    # Validation samples differ in size within a set (like Middlebury scenes).
+    val = {"pairs": _items([5], 2) + _items([7], 2, (48, 72)), "triples": _items([6], 3)}
     settings = TrainSettings(steps=2, batch_size=2, lr=1e-3, workers=0, checkpoint_every=1, validate_every=1,
                              part_weights=(1.0, 1.0))
     export = tmp_path / "exported.pt"

@@ -69,7 +69,8 @@ def _forward(model: ZipMVS, batch: dict[str, torch.Tensor]) -> Any:
 
 
 def evaluate_dataset(model: ZipMVS, dataset: Dataset, device: torch.device, conf_threshold: float = 0.5) -> dict[str, float]:
-    """Mean per-pixel metrics of the refined depth over a dataset (eval mode, no grad)."""
+    """Pixel-weighted metrics of the refined depth over a dataset (eval mode, no grad); samples
+    may differ in size and view count."""
     model.eval()
     preds, gts, confs = [], [], []
     with torch.inference_mode():
@@ -82,7 +83,9 @@ def evaluate_dataset(model: ZipMVS, dataset: Dataset, device: torch.device, conf
             gt = sample["depth_gt"].numpy().copy()
             gt[~sample["mask"].numpy()] = np.nan
             gts.append(gt)
-    return depth_metrics(np.stack(preds), np.stack(gts), confidence=np.stack(confs), conf_threshold=conf_threshold)
+    # Samples may differ in size: pool their pixels (pixel-weighted metrics).
+    flat = [np.concatenate([a.ravel() for a in arrays]) for arrays in (preds, gts, confs)]
+    return depth_metrics(flat[0], flat[1], confidence=flat[2], conf_threshold=conf_threshold)
 
 
 def _infinite(loader: DataLoader) -> Iterator[dict[str, torch.Tensor]]:
