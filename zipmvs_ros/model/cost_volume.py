@@ -108,8 +108,9 @@ class ViewWeightNet(nn.Module):
     """Pixel-wise view weight from one source view's group-correlation volume.
 
     1x1x1 3D convs G -> 16 -> 8 -> 1 (BN + ReLU between), sigmoid, max over hypotheses. A 1x1x1
-    3D conv is a per-voxel linear map, so it runs as a 1x1 2D conv on the (D*H, W) plane:
-    the same arithmetic, on PyTorch's fast 2D path.
+    3D conv is a per-voxel linear map: it runs as one matrix product of the weight with the
+    (C, D*H*W) rows of the volume, which is the NCHW layout as it is (no layout copy; on CPU
+    about twice as fast as channels-last 1x1 convs). BatchNorm and ReLU see (B, C, D*H, W).
     """
 
     def __init__(self, groups: int, hidden: tuple[int, int] = (16, 8)) -> None:
@@ -128,12 +129,22 @@ class ViewWeightNet(nn.Module):
     def forward(self, correlation: torch.Tensor) -> torch.Tensor:
         """Args: correlation (B, G, D, H, W). Returns (B, 1, H, W) in (0, 1)."""
         b, g, d, h, w = correlation.shape
-        planes = correlation.reshape(b, g, d * h, w)
-        if planes.device.type == "cpu":
-            # 1x1 convs on CPU are an order of magnitude faster on channels-last tensors.
-            planes = planes.contiguous(memory_format=torch.channels_last)
-        logits = self.net(planes).reshape(b, 1, d, h, w)
-        return torch.sigmoid(logits.amax(dim=2))
+        x = correlation.reshape(b, g, d * h, w)
+        for layer in self.net:
+            x = pointwise_conv(x, layer) if isinstance(layer, nn.Conv2d) else layer(x)
+        return torch.sigmoid(x.reshape(b, 1, d, h, w).amax(dim=2))
+
+
+def pointwise_conv(x: torch.Tensor, conv: nn.Conv2d) -> torch.Tensor:
+    """A 1x1 ``conv`` (stride 1, no groups) as a matrix product. x (B, C, H, W) -> (B, C_out, H, W)."""
+    b, c, hh, ww = x.shape
+    rows = x.reshape(b, c, hh * ww)
+    weight = conv.weight[:, :, 0, 0]
+    if conv.bias is None:
+        out = torch.matmul(weight, rows)
+    else:
+        out = torch.baddbmm(conv.bias.view(1, -1, 1), weight.expand(b, -1, -1), rows)
+    return out.view(b, -1, hh, ww)
 
 
 def chunk_size(channels: int, hw: tuple[int, int], batch: int, budget_mb: float) -> int:

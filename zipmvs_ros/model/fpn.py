@@ -31,21 +31,44 @@ class FeaturePyramid(nn.Module):
 
     def forward(self, image: torch.Tensor) -> dict[int, torch.Tensor]:
         """Args: image (B, 3, H, W) in [0, 1]. Returns {1: (B,C1,H/2,W/2), 2: (B,C2,H/4,W/4),
-        3: (B,C3,H/8,W/8)} (sizes rounded up for odd inputs)."""
+        3: (B,C3,H/8,W/8)} (sizes rounded up for odd inputs).
+
+        The top-down path is computed factored (same function, training included): the summed
+        64-channel maps are only ever read through the 1x1 output convs, and a 1x1 conv commutes
+        with bilinear upsampling (a per-pixel linear map; the interpolation weights sum to 1, so
+        biases pass through too). Hence
+
+            out2(up(x3) + lat2(x2)) = up(out2(x3)) + (out2 o lat2)(x2)
+            out1(up(up(x3) + lat2(x2)) + lat1(x1)) = up(up(out1(x3)) + (out1 o lat2)(x2)) + (out1 o lat1)(x1)
+
+        with (out o lat) one 1x1 conv of weight W_out W_lat and bias W_out b_lat: no 64-channel
+        map at 1/4 or 1/2 resolution is ever built.
+        """
         if image.device.type == "cpu":
             # oneDNN's 2D convolutions run markedly faster on channels-last tensors on CPU.
             image = image.contiguous(memory_format=torch.channels_last)
         x1 = self.down1(self.stem(image))
         x2 = self.down2(x1)
         x3 = self.down3(x2)
-        feats = {3: self.out3(x3)}
-        # In-place sums: the 64-channel maps at 1/2 resolution dominate the pyramid's memory.
-        inter = F.interpolate(x3, size=x2.shape[2:], mode="bilinear", align_corners=False)
-        inter += self.lateral2(x2)
-        del x2, x3
-        feats[2] = self.out2(inter)
-        inter = F.interpolate(inter, size=x1.shape[2:], mode="bilinear", align_corners=False)
-        inter += self.lateral1(x1)
-        del x1
-        feats[1] = self.out1(inter)
+        c2 = self.out2.out_channels
+        w_out = torch.cat([self.out2.weight, self.out1.weight], dim=0)[:, :, 0, 0]  # (C2 + C1, C3)
+        # Level 3 and the coarse parts of levels 2 and 1, all from x3 at 1/8 resolution.
+        feat3 = self.out3(x3)
+        coarse = F.conv2d(x3, w_out[:, :, None, None])
+        del x3
+        lat2_w, lat2_b = _composed_1x1(w_out, self.lateral2)
+        mid = F.interpolate(coarse, size=x2.shape[2:], mode="bilinear", align_corners=False)
+        mid = mid + F.conv2d(x2, lat2_w, lat2_b)
+        del x2, coarse
+        lat1_w, lat1_b = _composed_1x1(w_out[c2:], self.lateral1)
+        feat1 = F.interpolate(mid[:, c2:], size=x1.shape[2:], mode="bilinear", align_corners=False)
+        feat1 = feat1 + F.conv2d(x1, lat1_w, lat1_b)
+        feats = {3: feat3, 2: mid[:, :c2], 1: feat1}
         return {lvl: f.contiguous() for lvl, f in feats.items()}
+
+
+def _composed_1x1(w_out: torch.Tensor, lateral: nn.Conv2d) -> tuple[torch.Tensor, torch.Tensor]:
+    """Weight (O, I, 1, 1) and bias (O,) of ``out o lateral`` for a 1x1 out-conv matrix (O, M)."""
+    w_lat = lateral.weight[:, :, 0, 0]  # (M, I)
+    bias = w_out @ lateral.bias if lateral.bias is not None else None
+    return (w_out @ w_lat)[:, :, None, None], bias

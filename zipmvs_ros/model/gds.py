@@ -114,23 +114,26 @@ class DepthSpeculator(nn.Module):
         """
         b, c, h, w = feature.shape
         norm_depth = _to_normalised_inverse(depth_up, d_min, d_max)  # (B,1,H,W)
-        learned = self.offset_conv(feature)  # (B, 2K, H, W), deformable-style offsets
+        on_cpu = feature.device.type == "cpu"
+        # oneDNN's 3x3 convolutions are several times faster on channels-last input on CPU.
+        conv_in = feature.contiguous(memory_format=torch.channels_last) if on_cpu else feature
+        learned = self.offset_conv(conv_in).contiguous()  # (B, 2K, H, W), deformable-style offsets
         ys, xs = torch.meshgrid(
             torch.arange(h, device=feature.device, dtype=feature.dtype),
             torch.arange(w, device=feature.device, dtype=feature.dtype),
             indexing="ij",
         )
-        # The 1x1-conv GRU runs on a (pixels, channels) matrix: the same arithmetic as the convs,
-        # with contiguous per-pixel channel vectors (fast on CPU, fine on GPU).
+        # The 1x1-conv GRU runs on a (channels, pixels) matrix: the same arithmetic as the convs;
+        # every gate slice is a contiguous block of rows, the pre-activations are single addmm /
+        # addcmul calls, and for B = 1 the feature and the hidden map are views (no copies).
         n_pix = b * h * w
-        feat_rows = feature.permute(0, 2, 3, 1).reshape(n_pix, c)
+        feat_cols = feature.transpose(0, 1).reshape(c, n_pix)
 
-        feat_cols = slice(0, c)
         # Feature contribution to the gates, once for all steps and directions.
-        fx_gates = F.linear(feat_rows, self.gate_x.weight[:, feat_cols, 0, 0], self.gate_x.bias)
-        fx_init = F.linear(feat_rows, self.init_x.weight[:, feat_cols, 0, 0], self.init_x.bias)
-        w_gate_d = self.gate_x.weight[:, c, 0, 0]
-        w_init_d = self.init_x.weight[:, c, 0, 0]
+        fx_gates = torch.addmm(self.gate_x.bias[:, None], self.gate_x.weight[:, :c, 0, 0], feat_cols)  # (3hd, N)
+        fx_init = torch.addmm(self.init_x.bias[:, None], self.init_x.weight[:, :c, 0, 0], feat_cols)  # (hd, N)
+        w_gate_d = self.gate_x.weight[:, c, 0, 0][:, None]
+        w_init_d = self.init_x.weight[:, c, 0, 0][:, None]
         w_h_zr = self.gate_h_zr.weight[:, :, 0, 0]
         w_h_c = self.gate_h_c.weight[:, :, 0, 0]
         hd = self.hidden
@@ -143,17 +146,19 @@ class DepthSpeculator(nn.Module):
             del offsets
             grid = torch.stack([gx, gy], dim=-1).view(b, self.samples * h, w, 2)
             sampled = F.grid_sample(norm_depth, grid, mode="bilinear", padding_mode="border", align_corners=True)
-            # (S, N, 1): step-major columns of sampled normalised inverse depth.
-            sampled = sampled.view(b, self.samples, h * w).permute(1, 0, 2).reshape(self.samples, n_pix, 1)
-            hid = torch.tanh(torch.addcmul(fx_init, sampled[0], w_init_d))
+            # (S, 1, N): step-major rows of sampled normalised inverse depth.
+            sampled = sampled.view(b, self.samples, h * w).transpose(0, 1).reshape(self.samples, 1, n_pix)
+            hid = torch.tanh(torch.addcmul(fx_init, w_init_d, sampled[0]))
             for step in range(1, self.samples):
-                gates = torch.addcmul(fx_gates, sampled[step], w_gate_d)
-                zr = torch.sigmoid(gates[:, : 2 * hd] + F.linear(hid, w_h_zr))
-                z, r = zr[:, :hd], zr[:, hd:]
-                cand = torch.tanh(gates[:, 2 * hd :] + F.linear(r * hid, w_h_c))
+                gates = torch.addcmul(fx_gates, w_gate_d, sampled[step])
+                zr = torch.sigmoid(torch.addmm(gates[: 2 * hd], w_h_zr, hid))
+                z, r = zr[:hd], zr[hd:]
+                cand = torch.tanh(torch.addmm(gates[2 * hd :], w_h_c, r * hid))
                 hid = torch.lerp(hid, cand, z)
-            hid_map = hid.view(b, h, w, hd).permute(0, 3, 1, 2)
-            outs.append(self.head(hid_map))
+            hid_map = hid.view(hd, b, h, w).transpose(0, 1)
+            if on_cpu:
+                hid_map = hid_map.contiguous(memory_format=torch.channels_last)
+            outs.append(self.head(hid_map).contiguous())
         out = torch.stack(outs, dim=1)  # (B, K, 2, H, W)
         cand_norm = (norm_depth + out[:, :, 0]).clamp(0.0, 1.0)  # (B,K,H,W)
         scores = out[:, :, 1]

@@ -36,7 +36,14 @@ class DepthRefinement(nn.Module):
         lo = d_min.view(-1, 1, 1, 1)
         span = (d_max - d_min).view(-1, 1, 1, 1)
         norm = (depth - lo) / span
-        up = self.depth_up(self.depth_branch(norm))[:, :, :h, :w]
+        if image.device.type == "cpu":
+            # oneDNN's 2D convolutions run markedly faster on channels-last tensors on CPU (the
+            # layout then propagates through every conv below; the arithmetic is the same).
+            image = image.contiguous(memory_format=torch.channels_last)
+            norm_in = norm.contiguous(memory_format=torch.channels_last)
+        else:
+            norm_in = norm
+        up = self.depth_up(self.depth_branch(norm_in))[:, :, :h, :w]
         if up.shape[2:] != (h, w):
             up = F.interpolate(up, size=(h, w), mode="nearest")
         # fuse(cat([up, img])) computed as conv(up) + conv(img) with the two weight halves:
@@ -49,4 +56,4 @@ class DepthRefinement(nn.Module):
         norm_up = F.interpolate(norm, scale_factor=2, mode="nearest")[:, :, :h, :w]
         if norm_up.shape[2:] != (h, w):
             norm_up = F.interpolate(norm, size=(h, w), mode="nearest")
-        return (norm_up + res) * span + lo
+        return ((norm_up + res) * span + lo).contiguous()
