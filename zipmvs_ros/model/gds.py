@@ -114,10 +114,10 @@ class DepthSpeculator(nn.Module):
         """
         b, c, h, w = feature.shape
         norm_depth = _to_normalised_inverse(depth_up, d_min, d_max)  # (B,1,H,W)
-        on_cpu = feature.device.type == "cpu"
-        # oneDNN's 3x3 convolutions are several times faster on channels-last input on CPU.
-        conv_in = feature.contiguous(memory_format=torch.channels_last) if on_cpu else feature
-        learned = self.offset_conv(conv_in).contiguous()  # (B, 2K, H, W), deformable-style offsets
+        # oneDNN's 3x3 convolutions are several times faster on channels-last input on CPU (the
+        # copy is a temporary, freed before the GRU's buffers exist).
+        layout = torch.channels_last if feature.device.type == "cpu" else torch.contiguous_format
+        learned = self.offset_conv(feature.contiguous(memory_format=layout)).contiguous()  # (B, 2K, H, W)
         ys, xs = torch.meshgrid(
             torch.arange(h, device=feature.device, dtype=feature.dtype),
             torch.arange(w, device=feature.device, dtype=feature.dtype),
@@ -156,9 +156,7 @@ class DepthSpeculator(nn.Module):
                 cand = torch.tanh(torch.addmm(gates[2 * hd :], w_h_c, r * hid))
                 hid = torch.lerp(hid, cand, z)
             hid_map = hid.view(hd, b, h, w).transpose(0, 1)
-            if on_cpu:
-                hid_map = hid_map.contiguous(memory_format=torch.channels_last)
-            outs.append(self.head(hid_map).contiguous())
+            outs.append(self.head(hid_map.contiguous(memory_format=layout)).contiguous())
         out = torch.stack(outs, dim=1)  # (B, K, 2, H, W)
         cand_norm = (norm_depth + out[:, :, 0]).clamp(0.0, 1.0)  # (B,K,H,W)
         scores = out[:, :, 1]

@@ -36,13 +36,10 @@ class DepthRefinement(nn.Module):
         lo = d_min.view(-1, 1, 1, 1)
         span = (d_max - d_min).view(-1, 1, 1, 1)
         norm = (depth - lo) / span
-        if image.device.type == "cpu":
-            # oneDNN's 2D convolutions run markedly faster on channels-last tensors on CPU (the
-            # layout then propagates through every conv below; the arithmetic is the same).
-            image = image.contiguous(memory_format=torch.channels_last)
-            norm_in = norm.contiguous(memory_format=torch.channels_last)
-        else:
-            norm_in = norm
+        # oneDNN's 2D convolutions run markedly faster on channels-last tensors on CPU (the
+        # layout then propagates through every conv below; the arithmetic is the same).
+        layout = torch.channels_last if image.device.type == "cpu" else torch.contiguous_format
+        norm_in = norm.contiguous(memory_format=layout)
         up = self.depth_up(self.depth_branch(norm_in))[:, :, :h, :w]
         if up.shape[2:] != (h, w):
             up = F.interpolate(up, size=(h, w), mode="nearest")
@@ -51,7 +48,8 @@ class DepthRefinement(nn.Module):
         conv, bn = self.fuse[0], self.fuse[1]
         fused = F.conv2d(up, conv.weight[:, :8], conv.bias, padding=1)
         del up
-        fused += F.conv2d(self.image_branch(image), conv.weight[:, 8:], None, padding=1)
+        # The image's channels-last copy is a temporary: gone before the peak of this sum.
+        fused += F.conv2d(self.image_branch(image.contiguous(memory_format=layout)), conv.weight[:, 8:], None, padding=1)
         res = self.residual(self.fuse[2](bn(fused)))
         norm_up = F.interpolate(norm, scale_factor=2, mode="nearest")[:, :, :h, :w]
         if norm_up.shape[2:] != (h, w):
