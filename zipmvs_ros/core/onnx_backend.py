@@ -78,7 +78,7 @@ class OnnxRuntimeNetwork:
     def from_model(cls, model: ZipMVS, spec: ExportSpec, threads: int = 0, device: str | torch.device = "cpu") -> "OnnxRuntimeNetwork":
         """Export ``model`` (the BatchNorm-folded inference copy) for ``spec`` in memory."""
         LOG.info("exporting the network for onnxruntime at %dx%d, %d views", spec.height, spec.width, spec.views)
-        # onnxruntime folds constants and fuses nodes itself when the session is built.
+        # No ONNX optimizer pass (minutes at 512x640): onnxruntime folds and fuses the graph itself.
         proto = export_onnx_model(model, spec, optimize=False)
         return cls(proto.SerializeToString(), spec, threads, device)
 

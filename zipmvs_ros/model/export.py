@@ -187,11 +187,15 @@ def export_onnx_model(model: ZipMVS, spec: ExportSpec, opset: int = DEFAULT_OPSE
     optimizer (constant folding, fewer nodes: what a TensorRT build wants; slower to export;
     onnxruntime does the same when it builds a session).
     """
-    wrapper = DepthConfidenceNet(model).cpu()
+    # Traced with autograd on (parameters frozen, so nothing is recorded): the 3D-conv layers then
+    # take their batched forms (one 2D conv per layer, not one per depth slice scattered into the
+    # output), the same function; at 512x640 with 5 views the export then took 38 s on this
+    # project's CPU instead of about 11 minutes.
+    wrapper = DepthConfidenceNet(model).cpu().requires_grad_(False)
     inputs = example_inputs(spec)
+    with torch.enable_grad(), _AdjugateInverseMode():
+        program = torch.export.export(wrapper, inputs, strict=False)
     with torch.no_grad():
-        with _AdjugateInverseMode():
-            program = torch.export.export(wrapper, inputs, strict=False)
         onnx_program = torch.onnx.export(
             program,
             inputs,
