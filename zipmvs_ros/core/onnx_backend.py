@@ -67,6 +67,8 @@ class OnnxRuntimeNetwork:
             providers.insert(0, "CUDAExecutionProvider")
         source = model if isinstance(model, bytes) else str(model)
         self.session = ort.InferenceSession(source, options, providers=providers)
+        # world_T_cam is float64, or float32 in a graph exported with float32 poses.
+        self._dtypes = [np.float64 if i.type == "tensor(double)" else np.float32 for i in self.session.get_inputs()]
 
     @classmethod
     def from_file(cls, onnx_path: str | Path, threads: int = 0, device: str | torch.device = "cpu") -> "OnnxRuntimeNetwork":
@@ -96,9 +98,8 @@ class OnnxRuntimeNetwork:
             raise InputError(f"this exported graph takes images {expected['images']}, got {tuple(images.shape)}")
         if not bool(((depth_min > 0) & (depth_max > depth_min)).all()):
             raise InputError("need 0 < depth_min < depth_max")
-        dtypes = (np.float32, np.float32, np.float64, np.float32, np.float32)
         tensors = (images, intrinsics, world_T_cam, depth_min, depth_max)
-        feeds = {n: np.ascontiguousarray(t.detach().cpu().numpy(), dtype=d) for n, t, d in zip(INPUT_NAMES, tensors, dtypes)}
+        feeds = {n: np.ascontiguousarray(t.detach().cpu().numpy(), dtype=d) for n, t, d in zip(INPUT_NAMES, tensors, self._dtypes)}
         depth, confidence = self.session.run(None, feeds)
         return torch.from_numpy(depth), torch.from_numpy(confidence)
 

@@ -156,12 +156,19 @@ def adjugate_inverse(matrix: torch.Tensor) -> torch.Tensor:
     return adjugate / det[..., None, None]
 
 
-class _AdjugateInverseMode(TorchFunctionMode):
-    """While active, ``torch.linalg.inv`` calls run ``adjugate_inverse`` (traceable to ONNX)."""
+class _ExportMode(TorchFunctionMode):
+    """While active, ``torch.linalg.inv`` calls run ``adjugate_inverse`` (traceable to ONNX) and,
+    with ``float32_poses``, ``Tensor.double()`` keeps float32 (TensorRT has no float64)."""
+
+    def __init__(self, float32_poses: bool = False) -> None:
+        super().__init__()
+        self.float32_poses = float32_poses
 
     def __torch_function__(self, func: Any, types: Any, args: tuple = (), kwargs: dict | None = None) -> Any:
         if func is torch.linalg.inv:
             return adjugate_inverse(args[0])
+        if self.float32_poses and func is torch.Tensor.double:
+            return args[0].float()
         return func(*args, **(kwargs or {}))
 
 
@@ -179,13 +186,17 @@ def example_inputs(spec: ExportSpec, device: torch.device | str = "cpu") -> tupl
     return tuple(t.to(device) for t in tensors)
 
 
-def export_onnx_model(model: ZipMVS, spec: ExportSpec, opset: int = DEFAULT_OPSET, optimize: bool = True) -> Any:
+def export_onnx_model(
+    model: ZipMVS, spec: ExportSpec, opset: int = DEFAULT_OPSET, optimize: bool = True, float32_poses: bool = False
+) -> Any:
     """Trace ``model`` for ``spec`` and convert it. Returns the ``onnx.ModelProto``.
 
     The caller usually passes the BatchNorm-folded copy (``bn_folding.fold_batchnorm``), which
     is what the eager inference path runs. Export runs on CPU. ``optimize`` runs the ONNX
     optimizer (constant folding, fewer nodes: what a TensorRT build wants; slower to export;
-    onnxruntime does the same when it builds a session).
+    onnxruntime does the same when it builds a session). ``float32_poses``: world_T_cam is a
+    float32 input and the pose algebra runs in float32 (eager runs it in float64), for runtimes
+    without float64 such as TensorRT.
     """
     # Traced with autograd on (parameters frozen, so nothing is recorded): the 3D-conv layers then
     # take their batched forms (one 2D conv per layer, not one per depth slice scattered into the
@@ -193,7 +204,9 @@ def export_onnx_model(model: ZipMVS, spec: ExportSpec, opset: int = DEFAULT_OPSE
     # project's CPU instead of about 11 minutes.
     wrapper = DepthConfidenceNet(model).cpu().requires_grad_(False)
     inputs = example_inputs(spec)
-    with torch.enable_grad(), _AdjugateInverseMode():
+    if float32_poses:
+        inputs = tuple(t.float() for t in inputs)
+    with torch.enable_grad(), _ExportMode(float32_poses):
         program = torch.export.export(wrapper, inputs, strict=False)
     with torch.no_grad():
         onnx_program = torch.onnx.export(
@@ -218,9 +231,12 @@ def file_sha256(path: str | Path) -> str:
     return digest.hexdigest()
 
 
-def export_metadata(model: ZipMVS, spec: ExportSpec, opset: int, weights: dict[str, Any]) -> dict[str, Any]:
+def export_metadata(
+    model: ZipMVS, spec: ExportSpec, opset: int, weights: dict[str, Any], float32_poses: bool = False
+) -> dict[str, Any]:
     """The sidecar written next to an exported graph: config, weights, input/output spec."""
     shapes = spec.input_shapes()
+    dtypes = {**INPUT_DTYPES, "world_T_cam": "float32"} if float32_poses else INPUT_DTYPES
     return {
         "format": FORMAT,
         "version": VERSION,
@@ -230,7 +246,7 @@ def export_metadata(model: ZipMVS, spec: ExportSpec, opset: int, weights: dict[s
         "batchnorm_folded": True,
         "weights": weights,
         "spec": {"height": spec.height, "width": spec.width, "views": spec.views},
-        "inputs": [{"name": n, "shape": list(shapes[n]), "dtype": INPUT_DTYPES[n]} for n in INPUT_NAMES],
+        "inputs": [{"name": n, "shape": list(shapes[n]), "dtype": dtypes[n]} for n in INPUT_NAMES],
         "outputs": [{"name": n, "shape": [1, 1, spec.height, spec.width], "dtype": "float32"} for n in OUTPUT_NAMES],
     }
 

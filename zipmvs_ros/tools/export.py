@@ -35,17 +35,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--weights", type=Path, default=None, help="checkpoint (default: shipped weights)")
     p.add_argument("--opset", type=int, default=DEFAULT_OPSET)
     p.add_argument("--no-optimize", action="store_true", help="skip the ONNX optimizer (faster export, more nodes)")
+    p.add_argument("--float32-poses", action="store_true", help="world_T_cam as float32 and pose algebra in float32 (TensorRT has no float64)")
     p.add_argument("--check", action="store_true", help="compare onnxruntime with PyTorch on a random input")
     p.add_argument("--out", type=Path, required=True, help="the .onnx file to write")
     p.add_argument("-v", "--verbose", action="store_true")
     return p
 
 
-def export_to_file(model: ZipMVS, spec: ExportSpec, out: Path, weights: dict[str, Any], opset: int = DEFAULT_OPSET, optimize: bool = True) -> Path:
+def export_to_file(
+    model: ZipMVS, spec: ExportSpec, out: Path, weights: dict[str, Any], opset: int = DEFAULT_OPSET,
+    optimize: bool = True, float32_poses: bool = False,
+) -> Path:
     """Export the BatchNorm-folded copy of ``model`` to ``out`` plus its sidecar."""
     folded = fold_batchnorm(model)
-    proto = export_onnx_model(folded, spec, opset, optimize)
-    return write_export(proto, export_metadata(folded, spec, opset, weights), out)
+    proto = export_onnx_model(folded, spec, opset, optimize, float32_poses)
+    return write_export(proto, export_metadata(folded, spec, opset, weights, float32_poses), out)
 
 
 def weights_record(path: Path | None) -> dict[str, Any]:
@@ -73,7 +77,9 @@ def main(argv: list[str] | None = None) -> int:
         spec = ExportSpec(args.size[0], args.size[1], args.views)
         model = load_model(args.weights, "cpu")
         with torch.no_grad():
-            out = export_to_file(model, spec, args.out, weights_record(args.weights), args.opset, not args.no_optimize)
+            out = export_to_file(
+                model, spec, args.out, weights_record(args.weights), args.opset, not args.no_optimize, args.float32_poses
+            )
         print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB) for {spec.views} views at {spec.height}x{spec.width}")
         if args.check:
             print("onnxruntime vs PyTorch:", compare_with_torch(model, out, spec))
