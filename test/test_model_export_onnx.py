@@ -20,7 +20,7 @@ from zipmvs_ros.core.pipeline import DepthEstimator
 from zipmvs_ros.errors import InputError
 from zipmvs_ros.model.bn_folding import fold_batchnorm
 from zipmvs_ros.model.config import ZipMVSConfig
-from zipmvs_ros.model.export import ExportSpec, adjugate_inverse, example_inputs, sidecar_path
+from zipmvs_ros.model.export import ExportSpec, ExportTraceMode, adjugate_inverse, example_inputs, sidecar_path
 from zipmvs_ros.model.inference import predict
 from zipmvs_ros.model.zipmvs import ZipMVS
 from zipmvs_ros.tools.export import export_to_file
@@ -115,3 +115,13 @@ def test_adjugate_inverse_equals_linalg_inv(n: int) -> None:
     a = torch.randn(5, 2, n, n, generator=gen, dtype=torch.float64) + 2.0 * torch.eye(n, dtype=torch.float64)
     a[0, 0] = torch.eye(n, dtype=torch.float64)[torch.randperm(n, generator=gen)]  # zero diagonal possible
     assert torch.allclose(adjugate_inverse(a), torch.linalg.inv(a), atol=1e-9)
+
+
+def test_export_mode_replaces_inverse_and_optionally_float64() -> None:
+    a = torch.tensor([[0.0, 2.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 4.0]])
+    with ExportTraceMode():
+        inv = torch.linalg.inv(a)
+        kept = a.double()
+    assert torch.allclose(inv @ a, torch.eye(3)) and kept.dtype == torch.float64
+    with ExportTraceMode(float32_poses=True):
+        assert a.double().dtype == torch.float32

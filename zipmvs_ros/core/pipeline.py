@@ -84,7 +84,8 @@ class DepthEstimator:
         coefficients: memory model; None loads the shipped calibration for this device, or
             measures one when ``calibrate_if_missing`` (e.g. on a CUDA device).
         measure_memory: also measure each call's peak (CUDA cheap; CPU runs the profiler;
-            onnxruntime: the process's resident-memory growth).
+            onnxruntime: the process's resident-memory growth during the call, which is near zero
+            once the session's arena has grown; its first run gives the peak).
         backend: "torch" (eager PyTorch) or "onnxruntime" (the exported graph).
         onnx_path: onnxruntime only: a graph written by ``zipmvs-export`` (fixes the inference
             size and view count); None exports the network in memory per (size, views).

@@ -156,7 +156,7 @@ def adjugate_inverse(matrix: torch.Tensor) -> torch.Tensor:
     return adjugate / det[..., None, None]
 
 
-class _ExportMode(TorchFunctionMode):
+class ExportTraceMode(TorchFunctionMode):
     """While active, ``torch.linalg.inv`` calls run ``adjugate_inverse`` (traceable to ONNX) and,
     with ``float32_poses``, ``Tensor.double()`` keeps float32 (TensorRT has no float64)."""
 
@@ -206,7 +206,7 @@ def export_onnx_model(
     inputs = example_inputs(spec)
     if float32_poses:
         inputs = tuple(t.float() for t in inputs)
-    with torch.enable_grad(), _ExportMode(float32_poses):
+    with torch.enable_grad(), ExportTraceMode(float32_poses):
         program = torch.export.export(wrapper, inputs, strict=False)
     with torch.no_grad():
         onnx_program = torch.onnx.export(
