@@ -51,15 +51,18 @@ def _assert_close_rel(a: torch.Tensor, b: torch.Tensor, rtol: float = 1e-4) -> N
 
 
 @pytest.mark.parametrize(
-    "c_out, stride, bias",
-    [(6, (1, 1, 1), False), (6, (1, 1, 1), True), (6, (2, 2, 2), False), (6, (1, 2, 2), True), (1, (1, 1, 1), True)],
+    "c_in, c_out, stride, bias",
+    [(4, 6, (1, 1, 1), False), (1, 6, (1, 1, 1), True), (1, 6, (1, 1, 1), False), (4, 6, (2, 2, 2), False),
+     (4, 6, (1, 2, 2), True), (4, 1, (1, 1, 1), True)],
 )
-def test_conv3d_training_path_matches_reference(c_out: int, stride: tuple[int, int, int], bias: bool) -> None:
-    """Every autograd path of Conv3d (stacked taps, output-stacked single channel, strided) gives
-    torch's conv3d output and the same gradients for input, weight and bias."""
+def test_conv3d_training_path_matches_reference(c_in: int, c_out: int, stride: tuple[int, int, int], bias: bool) -> None:
+    """Every autograd path of Conv3d (input-stacked taps for one input channel, output-stacked
+    taps for one output channel, torch's conv3d otherwise) and the slice-wise inference path
+    give torch's conv3d output, and the same gradients for
+    input, weight and bias."""
     torch.manual_seed(0)
-    conv = Conv3d(4, c_out, 3, stride=stride, padding=1, bias=bias)
-    x = torch.rand(2, 4, 7, 11, 13, requires_grad=True)
+    conv = Conv3d(c_in, c_out, 3, stride=stride, padding=1, bias=bias)
+    x = torch.rand(2, c_in, 7, 11, 13, requires_grad=True)
     params = (x, conv.weight) + ((conv.bias,) if bias else ())
     fast = conv(x)
     ref = F.conv3d(x, conv.weight, conv.bias, stride, 1)
@@ -76,8 +79,8 @@ def test_conv3d_training_path_matches_reference(c_out: int, stride: tuple[int, i
     [((1, 2, 2), (0, 1, 1), False), ((1, 2, 2), (0, 1, 1), True), ((2, 2, 2), (1, 1, 1), False), ((2, 2, 2), (1, 1, 1), True)],
 )
 def test_conv_transpose3d_paths_match_reference(stride: tuple[int, int, int], out_pad: tuple[int, int, int], bias: bool) -> None:
-    """Depth stride 1 (per-slice without autograd, stacked taps with it) and depth stride 2
-    (interleaved even/odd outputs) equal torch's conv_transpose3d, gradients included."""
+    """The slice-wise inference path (depth stride 1, short depth axis) equals torch's
+    conv_transpose3d; training and depth stride 2 are torch's own (gradients checked too)."""
     torch.manual_seed(0)
     deconv = ConvTranspose3d(6, 4, 3, stride=stride, padding=1, output_padding=out_pad, bias=bias)
     x = torch.rand(2, 6, 5, 6, 7, requires_grad=True)
@@ -115,3 +118,4 @@ def test_regularizer_training_gradients_match_torch_3d_convs() -> None:
     g_plain = _grads(out_plain, tuple(plain.parameters()))
     for a, b in zip(g_fast, g_plain):
         _assert_close_rel(a, b, rtol=1e-3)
+

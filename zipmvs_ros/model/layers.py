@@ -89,12 +89,16 @@ def _fold_depth(x: torch.Tensor) -> torch.Tensor:
 
 
 class Conv3d(nn.Conv3d):
-    """nn.Conv3d whose CPU forward runs as 2D convolutions (same weights, same result).
+    """nn.Conv3d with CPU paths that compute a 3-tap depth kernel as 2D convolutions.
 
-    PyTorch's CPU conv3d falls back to a slow im2col kernel; a 3-tap depth kernel is instead
-    computed as a 2D conv over the three input slices stacked on the channel axis: one conv per
-    output slice without autograd (temporary at 3/D of the input), one conv over all slices
-    folded into the batch under autograd (no per-slice graph nodes).
+    Without autograd, one 2D conv per output slice over the three input slices stacked on the
+    channel axis: the temporary is 3/D of the input (torch's CPU conv3d is sometimes faster but
+    allocates a workspace several times the volume: 61 MB instead of 19 MB at 256x320, 3 views,
+    which would break the memory model and cap). Under autograd, the single-output-channel probability head runs one conv of every
+    input slice with the taps stacked on the output channels (torch's conv3d backward is slow
+    with one output map) and a single-input-channel layer stacks the taps on the input channels
+    (all slices folded into the batch, no per-slice graph nodes). Everything else is torch's
+    conv3d. Same weights, same result.
     """
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -102,76 +106,51 @@ class Conv3d(nn.Conv3d):
             return super().forward(x)
         sd = self.stride[0]
         d_out = (x.shape[2] + 2 - 3) // sd + 1
-        weight = torch.cat([self.weight[:, :, k] for k in range(3)], dim=1)  # (Cout, 3C, kh, kw)
-
-        def conv2d(s: torch.Tensor) -> torch.Tensor:
-            return F.conv2d(s, weight, self.bias, self.stride[1:], self.padding[1:])
-
         if torch.is_grad_enabled():
-            return self._train_forward(x, weight, d_out)
-        return _per_depth_slice(x, d_out, lambda o: (o * sd - 1, o * sd, o * sd + 1), conv2d)
+            return self._train_forward(x, d_out)
+        weight = torch.cat([self.weight[:, :, k] for k in range(3)], dim=1)  # (Cout, 3C, kh, kw)
+        return _per_depth_slice(
+            x, d_out, lambda o: (o * sd - 1, o * sd, o * sd + 1),
+            lambda s: F.conv2d(s, weight, self.bias, self.stride[1:], self.padding[1:]),
+        )
 
-
-    def _train_forward(self, x: torch.Tensor, weight: torch.Tensor, d_out: int) -> torch.Tensor:
-        """The autograd path, (B, C, D, H, W) -> (B, C_out, d_out, H', W').
-
-        Which form is fastest (forward + backward, measured on the CPU at the U-Nets' sizes)
-        depends on the layer: torch's conv3d for spatially strided layers; for one output
-        channel (the probability head, whose conv backward is slow with a single output map)
-        one conv of every input slice with the taps stacked on the output channels, summed
-        with shifts; otherwise the input taps stacked on the channel axis.
-        """
-        if self.stride[1:] != (1, 1):
+    def _train_forward(self, x: torch.Tensor, d_out: int) -> torch.Tensor:
+        """The autograd path, (B, C, D, H, W) -> (B, C_out, d_out, H', W') (class docstring)."""
+        b, c_in, c_out = x.shape[0], self.in_channels, self.out_channels
+        if self.stride != (1, 1, 1) or (c_out != 1 and c_in != 1):
             return super().forward(x)
-        b, c_out = x.shape[0], self.out_channels
-        if c_out == 1 and self.stride[0] == 1:
+        if c_out == 1:
             taps = torch.cat([self.weight[:, :, k] for k in range(3)], dim=0)  # (3, C, kh, kw)
             z = _unfold_depth(F.conv2d(_fold_depth(x), taps, None, 1, self.padding[1:]), b)  # (B, 3, D, H, W)
             zp = F.pad(z, (0, 0, 0, 0, 1, 1))
             d = x.shape[2]
             y = zp[:, 0:1, 0:d] + zp[:, 1:2, 1 : d + 1] + zp[:, 2:3, 2 : d + 2]
             return y if self.bias is None else y + self.bias.view(1, -1, 1, 1, 1)
-        y = F.conv2d(_stack_depth_taps(x, self.stride[0], d_out), weight, self.bias, 1, self.padding[1:])
+        weight = torch.cat([self.weight[:, :, k] for k in range(3)], dim=1)  # (Cout, 3, kh, kw)
+        y = F.conv2d(_stack_depth_taps(x, 1, d_out), weight, self.bias, 1, self.padding[1:])
         return _unfold_depth(y, b)
 
 
 class ConvTranspose3d(nn.ConvTranspose3d):
-    """nn.ConvTranspose3d with fast CPU paths for depth stride 1 and depth stride 2.
-
-    Depth stride 1 (the (1, 2, 2) decoders): out[d] = sum_k convT2d(x[d + 1 - k], W[:, :, k]),
-    the three taps stacked on the channel axis. Depth stride 2 with output padding 1 (the
-    level-3 decoders, D -> 2D): out[2m] = convT2d(x[m], W1) and
-    out[2m + 1] = convT2d(x[m], W2) + convT2d(x[m + 1], W0), from one 2D transposed conv of
-    every input slice with the three taps stacked on the output channels.
-    """
-
-    def _supported(self, output_size: list[int] | None) -> bool:
-        if output_size is not None or not _depth_taps_supported(self.kernel_size, self.padding, self.dilation, self.groups):
-            return False
-        return (self.stride[0], self.output_padding[0]) in ((1, 0), (2, 1))
+    """nn.ConvTranspose3d with a CPU inference path for depth stride 1 (the (1, 2, 2) decoders):
+    out[d] = sum_k convT2d(x[d + 1 - k], W[:, :, k]), the three taps stacked on the channel
+    axis, one 2D transposed conv per output slice. Training and depth stride 2 use torch's
+    conv_transpose3d (measured faster there)."""
 
     def forward(self, x: torch.Tensor, output_size: list[int] | None = None) -> torch.Tensor:
-        if x.device.type != "cpu" or not self._supported(output_size):
+        if (
+            torch.is_grad_enabled()
+            or x.device.type != "cpu"
+            or output_size is not None
+            or self.stride[0] != 1
+            or self.output_padding[0] != 0
+            or not _depth_taps_supported(self.kernel_size, self.padding, self.dilation, self.groups)
+        ):
             return super().forward(x, output_size)
-        stride, padding, out_pad = self.stride[1:], self.padding[1:], self.output_padding[1:]
-        b, d = x.shape[0], x.shape[2]
-        if self.stride[0] == 2:
-            weight = torch.cat([self.weight[:, :, k] for k in range(3)], dim=1)  # (Cin, 3Cout, kh, kw)
-            z = _unfold_depth(F.conv_transpose2d(_fold_depth(x), weight, None, stride, padding, out_pad), b)
-            z0, z1, z2 = z.chunk(3, dim=1)  # each (B, Cout, D, H', W')
-            odd = z2 + F.pad(z0[:, :, 1:], (0, 0, 0, 0, 0, 1))
-            out = torch.stack([z1, odd], dim=3).flatten(2, 3)  # interleave: (B, Cout, 2D, H', W')
-            return out if self.bias is None else out + self.bias.view(1, -1, 1, 1, 1)
-        # Tap k of the stacked input holds slice d - 1 + k, which meets kernel tap 2 - k.
-        if torch.is_grad_enabled():
-            weight = torch.cat([self.weight[:, :, 2 - k] for k in range(3)], dim=0)  # (3Cin, Cout, kh, kw)
-            y = F.conv_transpose2d(_stack_depth_taps(x, 1, d), weight, self.bias, stride, padding, out_pad)
-            return _unfold_depth(y, b)
         weight = torch.cat([self.weight[:, :, k] for k in range(3)], dim=0)  # (3Cin, Cout, kh, kw)
+        stride, padding, out_pad = self.stride[1:], self.padding[1:], self.output_padding[1:]
         return _per_depth_slice(
-            x,
-            d,
-            lambda o: (o + 1, o, o - 1),
+            x, x.shape[2], lambda o: (o + 1, o, o - 1),
             lambda s: F.conv_transpose2d(s, weight, self.bias, stride, padding, out_pad),
         )
 
