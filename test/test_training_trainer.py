@@ -82,3 +82,22 @@ def test_ablation_initialises_from_full_weights(tmp_path: Path) -> None:
     save_checkpoint(tmp_path / "small.pt", ZipMVS(ZipMVSConfig(use_gds=False)))
     with pytest.raises(CheckpointError, match="lacks"):
         Trainer(tmp_path / "b", items, None, settings, init_weights=tmp_path / "small.pt")
+
+
+def test_batchnorm_recalibration_pools_the_sources(tmp_path: Path) -> None:
+    """Running statistics become the average over the recalibration batches of both parts,
+    whatever the last training batches were; parameters are untouched."""
+    torch.manual_seed(0)
+    dark = _items([1, 2], 2)
+    bright = _items([3, 4], 2)
+    for item in bright:
+        item["images"] = (item["images"] * 0.3 + 0.7).clamp(0, 1)
+    train = ConcatDataset([dark, bright])
+    settings = TrainSettings(steps=1, batch_size=2, workers=0, part_weights=(1.0, 1.0))
+    trainer = Trainer(tmp_path / "run", train, None, settings)
+    bn = next(m for m in trainer.model.modules() if isinstance(m, torch.nn.BatchNorm2d))
+    params = {k: v.clone() for k, v in trainer.model.named_parameters()}
+    trainer.recalibrate_batchnorm(6)
+    assert bn.momentum == 0.1  # restored
+    assert int(bn.num_batches_tracked) > 0 and not torch.allclose(bn.running_mean, torch.zeros_like(bn.running_mean))
+    assert all(torch.equal(v, params[k]) for k, v in trainer.model.named_parameters())

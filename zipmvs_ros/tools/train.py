@@ -100,6 +100,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-gds", action="store_true", help="ablation: the network without GDS (use_gds=False)")
     p.add_argument("--ddr-spacing", choices=("adaptive", "fixed"), default="adaptive",
                    help="ablation: 'fixed' replaces DDR's learned spacing by a fixed uniform band")
+    p.add_argument("--bn-recalibrate", type=int, default=0, metavar="N",
+                   help="before each validation, re-estimate BatchNorm statistics over N training batches")
     p.add_argument("--gds-choice-loss", action="store_true",
                    help="supervise GDS's best candidate per pixel and its direction choice (see training/loss.py)")
     p.add_argument("--export-best", type=Path, default=None,
@@ -195,6 +197,7 @@ def main(argv: list[str] | None = None) -> int:
             workers=args.workers,
             checkpoint_every=args.checkpoint_every,
             validate_every=args.validate_every,
+            bn_recalibration_batches=args.bn_recalibrate,
             loss_weights=LossWeights(speculative_best=0.5, speculative_choice=0.1) if args.gds_choice_loss else LossWeights(),
             part_weights=tuple(weights) if isinstance(train, ConcatDataset) else (),
         )

@@ -42,6 +42,10 @@ class TrainSettings:
     grad_clip: float = 5.0
     #: with several training parts: the share of batches drawn from each (ConcatDataset order)
     part_weights: tuple[float, ...] = ()
+    #: before each validation, re-estimate BatchNorm's running statistics over this many training
+    #: batches (0: keep the running averages). With one source per batch the running averages
+    #: follow whichever source came last; a fresh pooled estimate serves every source.
+    bn_recalibration_batches: int = 0
     loss_weights: LossWeights = field(default_factory=LossWeights)
 
     def validate(self) -> None:
@@ -192,12 +196,41 @@ class Trainer:
         gen = torch.Generator().manual_seed(s.seed + self.step)
         return DataLoader(self.train_set, batch_size=s.batch_size, shuffle=True, drop_last=True, generator=gen, **common)
 
+    def recalibrate_batchnorm(self, batches: int) -> None:
+        """Replace every BatchNorm's running mean/variance by their average over ``batches``
+        training batches (forward only, training-mode statistics, no parameter change)."""
+        s = self.settings
+        if isinstance(self.train_set, ConcatDataset) and s.part_weights:
+            sizes = [len(d) for d in self.train_set.datasets]  # type: ignore[arg-type]
+            sampler = MixedBatchSampler(sizes, s.part_weights, s.batch_size, seed=s.seed + 7919, start=self.step)
+            loader = DataLoader(self.train_set, batch_sampler=sampler, num_workers=0)
+        else:
+            gen = torch.Generator().manual_seed(s.seed + 7919 + self.step)
+            loader = DataLoader(self.train_set, batch_size=s.batch_size, shuffle=True, drop_last=True, generator=gen)
+        norms = [m for m in self.model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
+        momenta = [m.momentum for m in norms]
+        for m in norms:
+            m.reset_running_stats()
+            m.momentum = None  # cumulative average
+        self.model.train()
+        try:
+            with torch.no_grad():
+                for i, batch in enumerate(loader):
+                    if i >= batches:
+                        break
+                    _forward(self.model, _to_device(batch, self.device))
+        finally:
+            for m, momentum in zip(norms, momenta):
+                m.momentum = momentum
+
     def validate(self) -> dict[str, float]:
         """Score every validation set; keep the weights when the selection score improves.
 
         Returns:
             the flat metrics of the first set plus "score" and "step".
         """
+        if self.settings.bn_recalibration_batches > 0:
+            self.recalibrate_batchnorm(self.settings.bn_recalibration_batches)
         metrics = {name: evaluate_dataset(self.model, ds, self.device) for name, ds in self.val_sets.items()}
         score = selection_score(metrics)
         record = {"step": self.step, "score": score, **{name: m for name, m in metrics.items()}}
