@@ -25,7 +25,29 @@ COLOURS = {
     "speculative2": (120, 120, 120),
     "abs rel": (220, 50, 50),
     "share not within 2%": (50, 120, 220),
+    # per validation set (runs with several sets): share of pixels not within 2 %
+    "synthetic": (160, 80, 200),
+    "middlebury": (220, 50, 50),
+    "sevenscenes": (60, 170, 90),
+    "mvsnet": (240, 150, 30),
+    "validation": (50, 120, 220),
 }
+
+
+def validation_series(vrows: list[dict]) -> tuple[dict[str, tuple[np.ndarray, np.ndarray]], str]:
+    """Curves of a val_log: abs rel and 1 - within 2 % (one set, flat records), or 1 - within 2 %
+    per named set (records with one dict per set). Returns (series, panel title)."""
+    vx = np.array([r["step"] for r in vrows], float)
+    if vrows and "abs_rel" in vrows[0]:
+        return {
+            "abs rel": (vx, np.array([r["abs_rel"] for r in vrows], float)),
+            "share not within 2%": (vx, np.array([1 - r["within_2pct"] for r in vrows], float)),
+        }, "validation (refined depth)"
+    names = [k for k, v in (vrows[0].items() if vrows else []) if isinstance(v, dict)]
+    return {
+        name: (vx, np.array([1 - r[name]["within_2pct"] if name in r else math.nan for r in vrows], float))
+        for name in names
+    }, "validation: share not within 2 % per set"
 
 
 def smooth(values: np.ndarray, window: int) -> np.ndarray:
@@ -106,12 +128,8 @@ def main(argv: list[str] | None = None) -> int:
     val = args.run_dir / "val_log.jsonl"
     if val.is_file():
         vrows = [json.loads(line) for line in val.read_text().splitlines() if line.strip()]
-        vx = np.array([r["step"] for r in vrows], float)
-        vseries = {
-            "abs rel": (vx, np.array([r["abs_rel"] for r in vrows], float)),
-            "share not within 2%": (vx, np.array([1 - r["within_2pct"] for r in vrows], float)),
-        }
-        panel = draw_panel(vseries, "validation (16 scenes, refined depth)", log_y=True, size=(360, 720))
+        vseries, title = validation_series(vrows)
+        panel = draw_panel(vseries, title, log_y=True, size=(360, 720))
         panels.append(panel)
     save_png(args.out, np.concatenate(panels, axis=0))
     print(f"wrote {args.out}")
