@@ -1,0 +1,58 @@
+"""Weight-space interpolation of two checkpoints."""
+from __future__ import annotations
+
+import pytest
+import torch
+
+from zipmvs_ros.errors import CheckpointError
+from zipmvs_ros.model.zipmvs import ZipMVS
+from zipmvs_ros.training.weight_average import interpolate_state
+
+
+def test_interpolation_ends_and_middle() -> None:
+    torch.manual_seed(0)
+    a, b = ZipMVS().state_dict(), ZipMVS().state_dict()
+    for key in a:
+        if a[key].is_floating_point():
+            b[key] = a[key] + 1.0
+    mid = interpolate_state(a, b, 0.25)
+    key = next(k for k, v in a.items() if v.is_floating_point())
+    assert torch.allclose(mid[key], a[key] + 0.25)
+    assert all(torch.equal(interpolate_state(a, b, 1.0)[k], b[k]) for k in b)
+    counter = next(k for k, v in b.items() if not v.is_floating_point())
+    assert torch.equal(mid[counter], b[counter])
+    model = ZipMVS()
+    model.load_state_dict(mid)  # a loadable state
+
+
+def test_mismatch_is_refused() -> None:
+    a = ZipMVS().state_dict()
+    b = dict(a)
+    b.pop(next(iter(b)))
+    with pytest.raises(CheckpointError, match="keys"):
+        interpolate_state(a, b, 0.5)
+    with pytest.raises(CheckpointError, match="alpha"):
+        interpolate_state(a, a, 1.5)
+
+
+def test_cli_scores_each_alpha_and_exports_the_best(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    import json
+
+    from zipmvs_ros.model.checkpoint import load_model, read_checkpoint, save_checkpoint
+    from zipmvs_ros.tools.interpolate import main
+
+    torch.manual_seed(0)
+    save_checkpoint(tmp_path / "a.pt", ZipMVS())
+    save_checkpoint(tmp_path / "b.pt", ZipMVS())
+    out = tmp_path / "best.pt"
+    rc = main(["--a", str(tmp_path / "a.pt"), "--b", str(tmp_path / "b.pt"), "--alphas", "0,1",
+               "--run-dir", str(tmp_path / "run"), "--size", "64x80", "--train-scenes", "2", "--val-scenes", "1",
+               "--views", "3", "--batch-size", "1", "--bn-recalibrate", "1", "--export", str(out), "--threads", "1"])
+    assert rc == 0
+    results = json.loads((tmp_path / "run" / "interpolation.json").read_text())
+    assert set(results) == {"0.0", "1.0"}
+    best = max(results, key=lambda k: results[k]["score"])
+    assert read_checkpoint(out)["metadata"]["interpolation"]["alpha"] == float(best)
+    load_model(out)
+    assert main(["--a", str(tmp_path / "a.pt"), "--b", str(tmp_path / "b.pt"), "--alphas", "x",
+                 "--run-dir", str(tmp_path / "run2")]) != 0

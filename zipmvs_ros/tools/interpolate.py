@@ -1,0 +1,97 @@
+"""zipmvs-interpolate: pick the best interpolation between two checkpoints on validation.
+
+For each alpha, the weights (1 - alpha) * A + alpha * B are built (training/weight_average.py),
+BatchNorm statistics are re-estimated over --bn-recalibrate training batches, and the model is
+scored on the validation sets zipmvs-train builds from the same data flags (synthetic validation
+scenes, held-back Middlebury scenes, held-back 7-Scenes block). Every candidate is written to
+RUN_DIR/alpha_<alpha>.pt, the scores to RUN_DIR/interpolation.json, and the best (mean
+"within 2 %", the training run's selection score) is copied to --export.
+
+Example (A = the starting weights, B = a fine-tuned run's best):
+    zipmvs-interpolate --a zipmvs_ros/weights/zipmvs.pt --b runs/mixed/best.pt --alphas 0,0.5,1 \\
+        --run-dir runs/interp --size 384x512 --crop 128x160 --middlebury DIR --sevenscenes DIR
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import shutil
+from pathlib import Path
+
+import torch
+
+from zipmvs_ros.errors import ConfigError, ZipMVSError
+from zipmvs_ros.model.checkpoint import read_checkpoint, save_checkpoint
+from zipmvs_ros.tools import train as train_tool
+from zipmvs_ros.tools.cli_common import fail, setup_logging
+from zipmvs_ros.training.trainer import Trainer, TrainSettings, evaluate_dataset, selection_score
+from zipmvs_ros.training.weight_average import interpolate_state
+
+LOG = logging.getLogger("zipmvs.interpolate")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = train_tool.build_parser()
+    p.prog = "zipmvs-interpolate"
+    p.description = __doc__
+    p.formatter_class = argparse.RawDescriptionHelpFormatter
+    p.add_argument("--a", type=Path, required=True, help="first checkpoint (alpha = 0)")
+    p.add_argument("--b", type=Path, required=True, help="second checkpoint (alpha = 1)")
+    p.add_argument("--alphas", default="0,0.25,0.5,0.75,1", help="comma-separated interpolation factors in [0, 1]")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    setup_logging(args.verbose)
+    try:
+        alphas = [float(a) for a in args.alphas.split(",") if a.strip()]
+    except ValueError:
+        return fail(f"--alphas must be comma-separated numbers, got {args.alphas!r}")
+    if args.threads > 0:
+        torch.set_num_threads(args.threads)
+    try:
+        if not alphas:
+            raise ConfigError("give at least one alpha")
+        train, val, weights = train_tool.build_datasets(args)
+        if not val:
+            raise ConfigError("no validation set: give --val-scenes > 0, --middlebury or --sevenscenes")
+        state_a = read_checkpoint(args.a)["state_dict"]
+        state_b = read_checkpoint(args.b)["state_dict"]
+        settings = TrainSettings(steps=1, batch_size=args.batch_size, workers=0, seed=args.seed,
+                                 part_weights=tuple(weights) if len(weights) > 1 else ())
+        results: dict[str, dict] = {}
+        best: tuple[float, Path] | None = None
+        for alpha in alphas:
+            trainer = Trainer(args.run_dir / f"alpha_{alpha}", train, None, settings)
+            trainer.model.load_state_dict(interpolate_state(state_a, state_b, alpha))
+            if args.bn_recalibrate > 0:
+                trainer.recalibrate_batchnorm(args.bn_recalibrate)
+            metrics = {name: evaluate_dataset(trainer.model, ds, trainer.device) for name, ds in val.items()}
+            score = selection_score(metrics)
+            path = args.run_dir / f"alpha_{alpha}.pt"
+            save_checkpoint(path, trainer.model, metadata={"interpolation": {"a": str(args.a), "b": str(args.b), "alpha": alpha},
+                                                           "validation": metrics, "selection_score": score})
+            results[str(alpha)] = {"score": score, **metrics}
+            LOG.info("alpha %.2f: score %.4f %s", alpha, score,
+                     {k: round(v["within_2pct"], 3) for k, v in metrics.items()})
+            if best is None or score > best[0]:
+                best = (score, path)
+        (args.run_dir / "interpolation.json").write_text(json.dumps(results, indent=2) + "\n")
+        if args.export is not None and best is not None:
+            shutil.copyfile(best[1], args.export)
+            LOG.info("best alpha: %s (score %.4f) -> %s", best[1].name, best[0], args.export)
+    except ZipMVSError as exc:
+        return fail(str(exc))
+    for alpha, r in results.items():
+        print(f"alpha {alpha}: score {r['score']:.4f}  " + "  ".join(
+            f"{k} {100 * v['within_2pct']:.1f} %" for k, v in r.items() if isinstance(v, dict)))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
+
+
+__all__ = ["main", "build_parser"]
