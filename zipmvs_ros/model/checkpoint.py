@@ -21,7 +21,7 @@ from zipmvs_ros.model.zipmvs import ZipMVS
 LOG = logging.getLogger(__name__)
 FORMAT = "zipmvs_ros.checkpoint"
 VERSION = 1
-DEFAULT_WEIGHTS = "zipmvs_synthetic.pt"
+DEFAULT_WEIGHTS = "zipmvs.pt"
 
 
 def save_checkpoint(path: str | Path, model: ZipMVS, metadata: dict[str, Any] | None = None, extra: dict[str, Any] | None = None) -> Path:
