@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from zipmvs_ros.data.augment import PhotometricAugment, gaussian_blur
-from zipmvs_ros.data.crops import random_crop, scale_sample
+from zipmvs_ros.data.crops import random_crop, resize_sample
 from zipmvs_ros.data.synthetic import make_sample
 from zipmvs_ros.data.training_set import CropAugmentDataset, MixedBatchSampler, frames_to_item
 from zipmvs_ros.errors import ConfigError
@@ -62,7 +62,7 @@ def test_crop_centres_sources_on_the_reference_window(sample: dict[str, torch.Te
 
 def test_scale_keeps_rays(sample: dict[str, torch.Tensor]) -> None:
     """After scaling by s, pixel (x + 0.5) s - 0.5 has the same ray as pixel x."""
-    small = scale_sample(sample, 0.5)
+    small = resize_sample(sample, (48, 64))  # s = 0.5 from 96x128
     assert small["images"].shape[2:] == (48, 64) and small["depth_gt"].shape == (48, 64)
     K0, K1 = sample["intrinsics"][0].double(), small["intrinsics"][0].double()
     x = torch.tensor([30.0, 20.0, 1.0], dtype=torch.float64)

@@ -4,7 +4,8 @@ A crop keeps the camera: the reference window is cut from the full image and the
 point shifted by the window's corner; each source gets its own window of the same size, centred
 where the reference window's centre point (at the window's median GT depth) projects into it,
 so the sources still see what the reference window sees. Disparities, blur and texture stay at
-the full image's pixel scale. Optionally the sample is first scaled by a random factor.
+the full image's pixel scale. :class:`data.training_set.CropAugmentDataset` adds a random rescale
+(a window of size hw / f cut with :func:`random_crop`, then :func:`resize_sample` to hw).
 
 Samples are the dicts of :mod:`zipmvs_ros.data.training_set`.
 """
@@ -19,12 +20,6 @@ from zipmvs_ros.errors import ConfigError
 #: A reference window must hold at least this share of valid GT pixels (else it is redrawn).
 MIN_VALID_SHARE: float = 0.3
 _TRIES: int = 8
-
-
-def scale_sample(sample: dict[str, torch.Tensor], factor: float) -> dict[str, torch.Tensor]:
-    """Resize every view by ``factor`` (images bilinear with antialiasing, GT nearest, K scaled)."""
-    _, _, h, w = sample["images"].shape
-    return resize_sample(sample, (max(8, int(round(h * factor))), max(8, int(round(w * factor)))))
 
 
 def resize_sample(sample: dict[str, torch.Tensor], hw: tuple[int, int]) -> dict[str, torch.Tensor]:

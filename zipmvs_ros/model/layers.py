@@ -29,8 +29,7 @@ def _per_depth_slice(
     """Run a 3-tap-in-depth 3D (transposed) convolution as one 2D op per output depth slice.
 
     The inference path: the loop keeps the temporary at 3/D of the input. Under autograd the
-    slice reads would each create a zero-filled full-size gradient, so training uses
-    :func:`_stack_depth_taps` instead.
+    slice reads would each create a zero-filled full-size gradient, so training does not use it.
 
     Args:
         x: (B, C, D, H, W).
@@ -56,25 +55,23 @@ def _per_depth_slice(
     return out
 
 
-def _stack_depth_taps(x: torch.Tensor, step: int, count: int) -> torch.Tensor:
-    """All output slices' three depth taps at once, folded into the batch (the training path).
+def _stack_depth_taps(x: torch.Tensor) -> torch.Tensor:
+    """Every output slice's three depth taps at once, folded into the batch (the training path of
+    a depth-stride-1 conv).
 
-    Output slice ``o`` stacks the input slices ``o * step - 1``, ``o * step``, ``o * step + 1``
-    (zeros outside [0, D)) on the channel axis, tap-major.
+    Output slice ``o`` stacks the input slices ``o - 1``, ``o``, ``o + 1`` (zeros outside
+    [0, D)) on the channel axis, tap-major.
 
     Args:
         x: (B, C, D, H, W).
-        step: depth stride between output slices.
-        count: number of output slices.
 
     Returns:
-        (B * count, 3C, H, W), row ``b * count + o`` for batch element b, output slice o.
+        (B * D, 3C, H, W), row ``b * D + o`` for batch element b, output slice o.
     """
-    b, c, _, h, w = x.shape
+    b, c, d, h, w = x.shape
     padded = F.pad(x, (0, 0, 0, 0, 1, 1))
-    end = step * (count - 1) + 1
-    taps = torch.stack([padded[:, :, k : end + k : step] for k in range(3)], dim=1)  # (B, 3, C, count, H, W)
-    return taps.permute(0, 3, 1, 2, 4, 5).reshape(b * count, 3 * c, h, w)
+    taps = torch.stack([padded[:, :, k : k + d] for k in range(3)], dim=1)  # (B, 3, C, D, H, W)
+    return taps.permute(0, 3, 1, 2, 4, 5).reshape(b * d, 3 * c, h, w)
 
 
 def _unfold_depth(y: torch.Tensor, b: int) -> torch.Tensor:
@@ -94,11 +91,11 @@ class Conv3d(nn.Conv3d):
     Without autograd, one 2D conv per output slice over the three input slices stacked on the
     channel axis: the temporary is 3/D of the input (torch's CPU conv3d is sometimes faster but
     allocates a workspace several times the volume: 61 MB instead of 19 MB at 256x320, 3 views,
-    which would break the memory model and cap). Under autograd, the single-output-channel probability head runs one conv of every
-    input slice with the taps stacked on the output channels (torch's conv3d backward is slow
-    with one output map) and a single-input-channel layer stacks the taps on the input channels
-    (all slices folded into the batch, no per-slice graph nodes). Everything else is torch's
-    conv3d. Same weights, same result.
+    which would break the memory model and cap). Under autograd, the single-output-channel
+    probability head runs one conv of every input slice with the taps stacked on the output
+    channels (torch's conv3d backward is slow with one output map) and a single-input-channel
+    layer stacks the taps on the input channels (all slices folded into the batch, no per-slice
+    graph nodes). Everything else is torch's conv3d. Same weights, same result.
     """
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -107,15 +104,15 @@ class Conv3d(nn.Conv3d):
         sd = self.stride[0]
         d_out = (x.shape[2] + 2 - 3) // sd + 1
         if torch.is_grad_enabled():
-            return self._train_forward(x, d_out)
+            return self._train_forward(x)
         weight = torch.cat([self.weight[:, :, k] for k in range(3)], dim=1)  # (Cout, 3C, kh, kw)
         return _per_depth_slice(
             x, d_out, lambda o: (o * sd - 1, o * sd, o * sd + 1),
             lambda s: F.conv2d(s, weight, self.bias, self.stride[1:], self.padding[1:]),
         )
 
-    def _train_forward(self, x: torch.Tensor, d_out: int) -> torch.Tensor:
-        """The autograd path, (B, C, D, H, W) -> (B, C_out, d_out, H', W') (class docstring)."""
+    def _train_forward(self, x: torch.Tensor) -> torch.Tensor:
+        """The autograd path, (B, C, D, H, W) -> (B, C_out, D', H', W') (class docstring)."""
         b, c_in, c_out = x.shape[0], self.in_channels, self.out_channels
         if self.stride != (1, 1, 1) or (c_out != 1 and c_in != 1):
             return super().forward(x)
@@ -127,7 +124,7 @@ class Conv3d(nn.Conv3d):
             y = zp[:, 0:1, 0:d] + zp[:, 1:2, 1 : d + 1] + zp[:, 2:3, 2 : d + 2]
             return y if self.bias is None else y + self.bias.view(1, -1, 1, 1, 1)
         weight = torch.cat([self.weight[:, :, k] for k in range(3)], dim=1)  # (Cout, 3, kh, kw)
-        y = F.conv2d(_stack_depth_taps(x, 1, d_out), weight, self.bias, 1, self.padding[1:])
+        y = F.conv2d(_stack_depth_taps(x), weight, self.bias, 1, self.padding[1:])
         return _unfold_depth(y, b)
 
 

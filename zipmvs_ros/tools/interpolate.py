@@ -25,7 +25,16 @@ from zipmvs_ros.errors import ConfigError, ZipMVSError
 from zipmvs_ros.model.checkpoint import read_checkpoint, save_checkpoint
 from zipmvs_ros.tools import train as train_tool
 from zipmvs_ros.tools.cli_common import fail, setup_logging
-from zipmvs_ros.training.trainer import Trainer, TrainSettings, evaluate_dataset, selection_score
+from zipmvs_ros.model.zipmvs import ZipMVS
+from zipmvs_ros.training.trainer import (
+    RECALIBRATION_SEED_OFFSET,
+    TrainSettings,
+    evaluate_dataset,
+    make_loader,
+    recalibrate_batchnorm,
+    seed_everything,
+    selection_score,
+)
 from zipmvs_ros.training.weight_average import interpolate_state
 
 LOG = logging.getLogger("zipmvs.interpolate")
@@ -54,24 +63,28 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if not alphas:
             raise ConfigError("give at least one alpha")
-        train, val, weights = train_tool.build_datasets(args)
-        if not val:
+        data = train_tool.build_datasets(args)
+        if not data.val:
             raise ConfigError("no validation set: give --val-scenes > 0, --middlebury or --sevenscenes")
         state_a = read_checkpoint(args.a)["state_dict"]
         state_b = read_checkpoint(args.b)["state_dict"]
         settings = TrainSettings(steps=1, batch_size=args.batch_size, workers=0, seed=args.seed,
-                                 part_weights=tuple(weights) if len(weights) > 1 else ())
+                                 part_weights=tuple(data.weights) if len(data.weights) > 1 else ())
+        device = torch.device(args.device)
+        model = ZipMVS().to(device)
+        args.run_dir.mkdir(parents=True, exist_ok=True)
         results: dict[str, dict] = {}
         best: tuple[float, Path] | None = None
         for alpha in alphas:
-            trainer = Trainer(args.run_dir / f"alpha_{alpha}", train, None, settings)
-            trainer.model.load_state_dict(interpolate_state(state_a, state_b, alpha))
+            model.load_state_dict(interpolate_state(state_a, state_b, alpha))
             if args.bn_recalibrate > 0:
-                trainer.recalibrate_batchnorm(args.bn_recalibrate)
-            metrics = {name: evaluate_dataset(trainer.model, ds, trainer.device) for name, ds in val.items()}
+                seed_everything(args.seed)  # the same recalibration batches (crops, sources) for every alpha
+                loader = make_loader(data.train, settings, 0, seed_offset=RECALIBRATION_SEED_OFFSET, workers=0)
+                recalibrate_batchnorm(model, loader, args.bn_recalibrate, device)
+            metrics = {name: evaluate_dataset(model, ds, device) for name, ds in data.val.items()}
             score = selection_score(metrics)
             path = args.run_dir / f"alpha_{alpha}.pt"
-            save_checkpoint(path, trainer.model, metadata={"interpolation": {"a": str(args.a), "b": str(args.b), "alpha": alpha},
+            save_checkpoint(path, model, metadata={"interpolation": {"a": str(args.a), "b": str(args.b), "alpha": alpha},
                                                            "validation": metrics, "selection_score": score})
             results[str(alpha)] = {"score": score, **metrics}
             LOG.info("alpha %.2f: score %.4f %s", alpha, score,

@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import logging
 from pathlib import Path
+from typing import NamedTuple
 
 from torch.utils.data import ConcatDataset, Dataset
 
@@ -126,8 +127,18 @@ def _wrap(ds: Dataset, args: argparse.Namespace) -> Dataset:
     return CropAugmentDataset(ds, args.crop, tuple(args.scale_range), augment)
 
 
-def build_datasets(args: argparse.Namespace) -> tuple[Dataset, dict[str, Dataset], list[float]]:
-    """Training parts (concatenated), named validation sets and each part's batch share."""
+class TrainingData(NamedTuple):
+    """What :func:`build_datasets` makes: the training parts (concatenated when several), the
+    named validation sets, and per part its source name and batch share (ConcatDataset order)."""
+
+    train: Dataset
+    val: dict[str, Dataset]
+    weights: list[float]
+    names: list[str]
+
+
+def build_datasets(args: argparse.Namespace) -> TrainingData:
+    """Training parts, validation sets and batch shares from the command line."""
     parts: list[tuple[str, Dataset]] = []
     val: dict[str, Dataset] = {}
     cache_dir = args.cache_dir or args.run_dir / "cache"
@@ -173,20 +184,14 @@ def build_datasets(args: argparse.Namespace) -> tuple[Dataset, dict[str, Dataset
         raise ConfigError("--mix gives every source weight 0")
     datasets = [ds for _, ds in parts]
     train = datasets[0] if len(datasets) == 1 else ConcatDataset(datasets)
-    return train, val, weights
-
-
-def _source_names(args: argparse.Namespace) -> list[str]:
-    names = [] if args.no_synthetic else ["synthetic"]
-    names += [n for n, on in (("middlebury", args.middlebury), ("sevenscenes", args.sevenscenes)) if on is not None]
-    return names + ["mvsnet"] * len(args.mvsnet)
+    return TrainingData(train, val, weights, [name for name, _ in parts])
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     setup_logging(args.verbose)
     try:
-        train, val, weights = build_datasets(args)
+        train, val, weights, names = build_datasets(args)
         settings = TrainSettings(
             steps=args.steps,
             batch_size=args.batch_size,
@@ -202,8 +207,8 @@ def main(argv: list[str] | None = None) -> int:
             part_weights=tuple(weights) if isinstance(train, ConcatDataset) else (),
         )
         metadata = {
-            "data": [name for name in SOURCES if name in _source_names(args)],
-            "mix": dict(zip(_source_names(args), weights)),
+            "data": [name for name in SOURCES if name in names],
+            "mix": dict(zip(names, weights)),
             "crop": list(args.crop) if args.crop else None,
             "middlebury_val": args.middlebury_val if args.middlebury else None,
             "family": args.family,

@@ -103,6 +103,49 @@ def selection_score(metrics: dict[str, dict[str, float]]) -> float:
     return float(np.mean(values)) if values else float("nan")
 
 
+#: Added to the run's seed for the batches BatchNorm is recalibrated on (not the training stream).
+RECALIBRATION_SEED_OFFSET = 7919
+
+
+def make_loader(dataset: Dataset, settings: TrainSettings, start_step: int, seed_offset: int = 0,
+                workers: int | None = None) -> DataLoader:
+    """The training batches from ``start_step`` on: one source per batch with
+    ``settings.part_weights`` over a ConcatDataset (:class:`MixedBatchSampler`), else shuffled
+    batches; deterministic per (seed + seed_offset, start_step)."""
+    s = settings
+    n_workers = s.workers if workers is None else workers
+    common: dict[str, Any] = {"num_workers": n_workers, "persistent_workers": n_workers > 0}
+    seed = s.seed + seed_offset
+    if isinstance(dataset, ConcatDataset) and s.part_weights:
+        sizes = [len(d) for d in dataset.datasets]  # type: ignore[arg-type]
+        sampler = MixedBatchSampler(sizes, s.part_weights, s.batch_size, seed=seed, start=start_step)
+        return DataLoader(dataset, batch_sampler=sampler, **common)
+    gen = torch.Generator().manual_seed(seed + start_step)
+    return DataLoader(dataset, batch_size=s.batch_size, shuffle=True, drop_last=True, generator=gen, **common)
+
+
+def recalibrate_batchnorm(model: ZipMVS, loader: DataLoader, batches: int, device: torch.device) -> None:
+    """Replace every BatchNorm's running mean/variance by their average over the first
+    ``batches`` batches of ``loader`` (forward only, training-mode statistics, no parameter
+    change). With one source per batch the running averages follow whichever source came last;
+    a fresh pooled estimate serves every source."""
+    norms = [m for m in model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
+    momenta = [m.momentum for m in norms]
+    for m in norms:
+        m.reset_running_stats()
+        m.momentum = None  # cumulative average
+    model.train()
+    try:
+        with torch.no_grad():
+            for i, batch in enumerate(loader):
+                if i >= batches:
+                    break
+                _forward(model, _to_device(batch, device))
+    finally:
+        for m, momentum in zip(norms, momenta):
+            m.momentum = momentum
+
+
 class Trainer:
     """Runs and resumes a training job writing into ``run_dir``.
 
@@ -187,41 +230,13 @@ class Trainer:
         )
 
     def _loader(self) -> DataLoader:
-        s = self.settings
-        common: dict[str, Any] = {"num_workers": s.workers, "persistent_workers": s.workers > 0}
-        if isinstance(self.train_set, ConcatDataset) and s.part_weights:
-            sizes = [len(d) for d in self.train_set.datasets]  # type: ignore[arg-type]
-            sampler = MixedBatchSampler(sizes, s.part_weights, s.batch_size, seed=s.seed, start=self.step)
-            return DataLoader(self.train_set, batch_sampler=sampler, **common)
-        gen = torch.Generator().manual_seed(s.seed + self.step)
-        return DataLoader(self.train_set, batch_size=s.batch_size, shuffle=True, drop_last=True, generator=gen, **common)
+        return make_loader(self.train_set, self.settings, self.step)
 
     def recalibrate_batchnorm(self, batches: int) -> None:
-        """Replace every BatchNorm's running mean/variance by their average over ``batches``
-        training batches (forward only, training-mode statistics, no parameter change)."""
-        s = self.settings
-        if isinstance(self.train_set, ConcatDataset) and s.part_weights:
-            sizes = [len(d) for d in self.train_set.datasets]  # type: ignore[arg-type]
-            sampler = MixedBatchSampler(sizes, s.part_weights, s.batch_size, seed=s.seed + 7919, start=self.step)
-            loader = DataLoader(self.train_set, batch_sampler=sampler, num_workers=0)
-        else:
-            gen = torch.Generator().manual_seed(s.seed + 7919 + self.step)
-            loader = DataLoader(self.train_set, batch_size=s.batch_size, shuffle=True, drop_last=True, generator=gen)
-        norms = [m for m in self.model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
-        momenta = [m.momentum for m in norms]
-        for m in norms:
-            m.reset_running_stats()
-            m.momentum = None  # cumulative average
-        self.model.train()
-        try:
-            with torch.no_grad():
-                for i, batch in enumerate(loader):
-                    if i >= batches:
-                        break
-                    _forward(self.model, _to_device(batch, self.device))
-        finally:
-            for m, momentum in zip(norms, momenta):
-                m.momentum = momentum
+        """Re-estimate BatchNorm statistics over ``batches`` training batches drawn apart from the
+        training stream (see :func:`recalibrate_batchnorm`)."""
+        loader = make_loader(self.train_set, self.settings, self.step, seed_offset=RECALIBRATION_SEED_OFFSET, workers=0)
+        recalibrate_batchnorm(self.model, loader, batches, self.device)
 
     def validate(self) -> dict[str, float]:
         """Score every validation set; keep the weights when the selection score improves.
