@@ -694,6 +694,7 @@ def spin_node(make_node: Callable[[], Node], program: str, argv: list[str] | Non
     device), 2 on invalid parameters.
     """
     import rclpy
+    from rclpy._rclpy_pybind11 import RCLError
     from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 
     from zipmvs_ros.errors import ConfigError
@@ -711,6 +712,11 @@ def spin_node(make_node: Callable[[], Node], program: str, argv: list[str] | Non
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except RCLError:
+        # A signal that lands between the executor's "context ok?" check and its wait-set creation
+        # shuts the context down under it: that is the stop we were asked for, not a failure.
+        if rclpy.ok():
+            raise
     except ConfigError as err:
         print(f"{program}: invalid parameters: {err}", file=sys.stderr)
         status = 2
