@@ -1,10 +1,11 @@
-"""spin_node's stop path: a shutdown that lands inside the executor's loop is a clean stop."""
+"""Stop paths of the node and the replay tool: a shutdown that lands inside an executor call is a clean stop."""
 
 from __future__ import annotations
 
 import subprocess
 import sys
 import textwrap
+from pathlib import Path
 
 # The executor's spin checks "context ok?" and then builds a wait set; a SIGINT between the two shuts
 # the context down and rclpy raises RCLError from the wait set (seen in CI on the README test). The
@@ -29,3 +30,26 @@ def test_shutdown_inside_the_spin_loop_exits_cleanly(ros_env: dict[str, str]) ->
     proc = subprocess.run([sys.executable, "-c", RACE], env=ros_env, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
     assert "Traceback" not in proc.stderr, proc.stderr
+
+
+REPLAY_RACE = textwrap.dedent("""
+    import sys
+    import rclpy
+    from zipmvs_ros.ros.replay import BagReplayer
+    from zipmvs_ros.tools.replay import main
+
+    def play(self, executor):
+        rclpy.shutdown()
+        executor.spin_once(timeout_sec=0.1)
+
+    BagReplayer.play = play
+    sys.exit(main([sys.argv[1]]))
+""")
+
+
+def test_replay_stopped_inside_the_spin_loop_exits_cleanly(ros_env: dict[str, str]) -> None:
+    bag = Path(__file__).resolve().parents[1] / "bags" / "ground_robot"
+    proc = subprocess.run([sys.executable, "-c", REPLAY_RACE, str(bag)], env=ros_env, capture_output=True,
+                          text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert "Traceback" not in proc.stderr and "stopped" in proc.stderr, proc.stderr

@@ -41,6 +41,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     """Parse options, play the bag, print a summary. Returns the exit status."""
     import rclpy
+    from rclpy._rclpy_pybind11 import RCLError
     from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
     from rclpy.utilities import remove_ros_args
 
@@ -77,6 +78,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"zipmvs-replay: published {stats.published} messages in {stats.passes} pass(es), "
               f"{stats.wall_s:.2f} s")
     except (KeyboardInterrupt, ExternalShutdownException):
+        print("zipmvs-replay: stopped", file=sys.stderr)
+    except RCLError:
+        if rclpy.ok():  # a real failure; otherwise Ctrl-C shut the context down mid-publish or mid-wait
+            raise
         print("zipmvs-replay: stopped", file=sys.stderr)
     except ZipMVSError as err:
         print(f"zipmvs-replay: error: {err}", file=sys.stderr)
