@@ -8,16 +8,25 @@ import cv2
 import numpy as np
 import pytest
 
-from zipmvs_ros.data.sevenscenes import load_view_set, open_sequence, rank_sources, split_positions
+from zipmvs_ros.data.sevenscenes import (
+    COLOUR_K,
+    load_view_set,
+    open_sequence,
+    rank_sources,
+    register_depth,
+    split_positions,
+)
 from zipmvs_ros.errors import InputError
 
 K = np.array([[100.0, 0, 32.0], [0, 100.0, 24.0], [0, 0, 1]])
 
 
 def _write_sequence(root: Path, xs: list[float], depth_m: float = 2.0) -> None:
-    """A camera translating along x, looking at a fronto-parallel plane at ``depth_m``."""
+    """A camera translating along x, looking at a fronto-parallel plane at ``depth_m``; colour and
+    depth share K (registered)."""
     root.mkdir()
     np.savetxt(root / "camera-intrinsics.txt", K)
+    np.savetxt(root / "colour-intrinsics.txt", K)
     rng = np.random.default_rng(0)
     for i, x in enumerate(xs):
         n = 2 * i
@@ -43,6 +52,27 @@ def test_index_depth_and_poses(tmp_path: Path) -> None:
     R = seq.poses[5][:3, :3]
     assert np.allclose(R @ R.T, np.eye(3), atol=1e-9) and np.linalg.det(R) == pytest.approx(1.0)
     assert seq.poses[5][0, 3] == pytest.approx(0.05)
+
+
+def test_depth_is_resampled_onto_the_colour_grid(tmp_path: Path) -> None:
+    _write_sequence(tmp_path / "seq", [0.0, 0.1])
+    K_colour = np.array([[80.0, 0, 30.0], [0, 80.0, 20.0], [0, 0, 1]])
+    np.savetxt(tmp_path / "seq" / "colour-intrinsics.txt", K_colour)
+    seq = open_sequence(tmp_path / "seq")
+    assert np.allclose(seq.K, K_colour) and np.allclose(seq.K_depth, K)
+    assert np.allclose(seq.frame(0).K, K_colour)
+    raw = np.full((48, 64), 2.0, np.float32)
+    raw[:, 40:] = 3.0  # a depth edge between depth columns 39 and 40
+    reg = register_depth(raw, K, K_colour)
+    # Colour column u sees depth column 32 + (100 / 80) * (u - 30): the edge lands at u = 36.4.
+    assert np.all(reg[20, 31:36] == 2.0) and np.all(reg[20, 37:50] == 3.0)
+    # The colour camera sees wider than the depth camera: its border has no depth.
+    assert np.isnan(reg[20, 0]) and np.isnan(reg[20, 63]) and np.isnan(reg[0, 30])
+    assert set(np.unique(reg[np.isfinite(reg)])) == {2.0, 3.0}  # nearest sample, no blending
+    without = tmp_path / "plain"
+    _write_sequence(without, [0.0, 0.1])
+    (without / "colour-intrinsics.txt").unlink()
+    assert np.allclose(open_sequence(without).K, COLOUR_K)  # the 7-Scenes default
 
 
 def test_sources_follow_baseline_and_overlap(tmp_path: Path) -> None:
@@ -86,3 +116,35 @@ def test_shared_sequence(shared_data: Path) -> None:
     assert len(vs.frames) == 5 and vs.frames[0].hw == (480, 640)
     valid = np.isfinite(vs.frames[0].depth_gt)
     assert valid.mean() > 0.5 and 0.2 < vs.depth_min < vs.depth_max < 10.0
+
+
+def _photometric_ncc(seq, ref: int, src: int) -> float:
+    """NCC between the reference image and the source warped into it through the GT depth."""
+    fr, fs = seq.frame(ref, with_depth=True), seq.frame(src)
+    ys, xs = np.nonzero(np.isfinite(fr.depth_gt))
+    z = fr.depth_gt[ys, xs]
+    pts = np.linalg.inv(fr.K) @ np.stack([xs, ys, np.ones_like(xs)]) * z
+    cam = (np.linalg.inv(fs.world_T_cam) @ fr.world_T_cam @ np.vstack([pts, np.ones_like(z)]))[:3]
+    uv = (fs.K @ cam) / cam[2]
+    inside = (uv[0] > 1) & (uv[0] < 638) & (uv[1] > 1) & (uv[1] < 478) & (cam[2] > 0)
+    maps = [np.full(fr.depth_gt.shape, -1, np.float32) for _ in range(2)]
+    for m, row in zip(maps, uv[:2]):
+        m[ys[inside], xs[inside]] = row[inside]
+    grey = [cv2.cvtColor(f.image, cv2.COLOR_RGB2GRAY).astype(np.float32) for f in (fr, fs)]
+    warped = cv2.remap(grey[1], maps[0], maps[1], cv2.INTER_LINEAR)[ys[inside], xs[inside]]
+    a, b = grey[0][ys[inside], xs[inside]], warped
+    a, b = a - a.mean(), b - b.mean()
+    return float((a * b).sum() / np.sqrt((a * a).sum() * (b * b).sum()))
+
+
+def test_shared_sequence_colour_intrinsics_fit_the_photographs(shared_data: Path, tmp_path: Path) -> None:
+    root = shared_data / "sevenscenes_seq"
+    if not root.exists():
+        pytest.skip("sevenscenes_seq is not in ../shared/data")
+    seq = open_sequence(root)
+    # The same sequence read as the release describes it: one K for colour and depth.
+    as_released = type(seq)(seq.root, seq.numbers, seq.K_depth, seq.K_depth, seq.poses)
+    pairs = [(70, 90), (190, 210), (310, 330), (430, 450)]
+    ours = [_photometric_ncc(seq, r, s) for r, s in pairs]
+    theirs = [_photometric_ncc(as_released, r, s) for r, s in pairs]
+    assert all(a > b + 0.02 for a, b in zip(ours, theirs)), (ours, theirs)

@@ -2,7 +2,9 @@
 
 Layout: ``frame-NNNNNN.color.jpg``, ``frame-NNNNNN.depth.png`` (uint16 mm, 0 and 65535 = no
 depth), ``frame-NNNNNN.pose.txt`` (4x4 camera -> world, metres) and ``camera-intrinsics.txt``
-(3x3 K, used for colour and depth). Sources of a reference are chosen by baseline and overlap
+(3x3 K of the **depth** camera). The colour images have their own intrinsics: a
+``colour-intrinsics.txt`` beside the frames, else :data:`COLOUR_K` (measured on the shipped
+sequence); depth maps are resampled onto the colour pixel grid (:func:`register_depth`). Sources of a reference are chosen by baseline and overlap
 (:func:`rank_sources`); the depth bracket of a reference is its GT's robust range widened by
 ``RANGE_MARGIN`` (Kinect depth holes and edge misregistration make exact extremes unreliable).
 """
@@ -23,6 +25,13 @@ RANGE_MARGIN: float = 0.2  #: bracket = [p1 / (1 + m), p99 * (1 + m)] of the ref
 #: Preferred baseline as a share of the reference's median depth, and the accepted band.
 TARGET_BASELINE: float = 0.08
 BASELINE_BAND: tuple[float, float] = (0.02, 0.3)
+#: Intrinsics of the 7-Scenes colour camera at 640x480, measured here: the release's single
+#: camera-intrinsics.txt (f = 585, c = (320, 240)) fits its depth maps, but reprojecting colour
+#: through GT depth between frames 20 positions apart (12 pairs of the shared sequence) gives a
+#: mean NCC of 0.809 with it, 0.898 with the standard Kinect colour focal length 525 and 0.908
+#: with this K (f and c fitted on 12 other pairs 10 positions apart). Depth and colour share
+#: the optical centre here (a 1-2 cm offset did not generalise between the pair sets).
+COLOUR_K: np.ndarray = np.array([[520.0, 0.0, 310.0], [0.0, 520.0, 234.0], [0.0, 0.0, 1.0]])
 _FRAME = re.compile(r"frame-(\d+)\.color\.(jpg|png)$")
 
 
@@ -32,7 +41,8 @@ class SevenScenesSequence:
 
     root: Path
     numbers: list[int]
-    K: np.ndarray
+    K: np.ndarray  # (3, 3) colour camera: the K of every Frame and of the registered depth
+    K_depth: np.ndarray  # (3, 3) depth camera (camera-intrinsics.txt)
     poses: np.ndarray  # (N, 4, 4) camera -> world
 
     @property
@@ -43,7 +53,12 @@ class SevenScenesSequence:
         return self.root / f"frame-{number:06d}.{suffix}"
 
     def depth(self, index: int) -> np.ndarray:
-        """(480, 640) float32 depth in metres of frame ``index`` (position in ``numbers``), NaN unknown."""
+        """(H, W) float32 depth in metres of frame ``index`` (position in ``numbers``) on the colour
+        image's pixel grid (:func:`register_depth`), NaN unknown."""
+        return register_depth(self.raw_depth(index), self.K_depth, self.K)
+
+    def raw_depth(self, index: int) -> np.ndarray:
+        """(H, W) float32 depth in metres as recorded, on the depth camera's grid, NaN unknown."""
         import cv2
 
         path = self._path(self.numbers[index], "depth.png")
@@ -62,6 +77,29 @@ class SevenScenesSequence:
             path = self._path(number, "color.png")
         return Frame(read_image(path), self.K, self.poses[index], name=f"{number:06d}", frame_id=self.name,
                      depth_gt=self.depth(index) if with_depth else None)
+
+
+def register_depth(depth: np.ndarray, K_depth: np.ndarray, K_colour: np.ndarray) -> np.ndarray:
+    """Resample a depth map from the depth camera's pixel grid onto the colour camera's.
+
+    The two cameras share optical centre and axes, so the map between their pixels is affine and
+    depth values are unchanged; each colour pixel takes its nearest depth pixel (no blending
+    across depth edges), NaN where it falls outside the depth image.
+
+    Args:
+        depth: (H, W) float32 depth, NaN unknown.
+        K_depth, K_colour: (3, 3) intrinsics.
+    Returns:
+        (H, W) float32 depth on the colour grid.
+    """
+    import cv2
+
+    if np.allclose(K_depth, K_colour):
+        return depth
+    colour_to_depth = (K_depth @ np.linalg.inv(K_colour))[:2]
+    h, w = depth.shape
+    return cv2.warpAffine(depth, colour_to_depth, (w, h), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
+                          borderMode=cv2.BORDER_CONSTANT, borderValue=float("nan"))
 
 
 def _read_matrix(path: Path, shape: tuple[int, int]) -> np.ndarray:
@@ -85,7 +123,8 @@ def _orthonormalise(pose: np.ndarray) -> np.ndarray:
 
 
 def open_sequence(root: str | Path) -> SevenScenesSequence:
-    """Index a sequence folder (frames with colour, depth and pose)."""
+    """Index a sequence folder (frames with colour, depth and pose); colour intrinsics from
+    ``colour-intrinsics.txt`` when present, else :data:`COLOUR_K`."""
     root = Path(root)
     if not root.is_dir():
         raise InputError(f"{root}: not a folder")
@@ -93,9 +132,11 @@ def open_sequence(root: str | Path) -> SevenScenesSequence:
     numbers = [n for n in numbers if (root / f"frame-{n:06d}.pose.txt").is_file()]
     if len(numbers) < 2:
         raise InputError(f"{root}: fewer than 2 frames with frame-NNNNNN.color.jpg and .pose.txt")
-    K = _read_matrix(root / "camera-intrinsics.txt", (3, 3))
+    K_depth = _read_matrix(root / "camera-intrinsics.txt", (3, 3))
+    colour_path = root / "colour-intrinsics.txt"
+    K = _read_matrix(colour_path, (3, 3)) if colour_path.is_file() else COLOUR_K.copy()
     poses = np.stack([_orthonormalise(_read_matrix(root / f"frame-{n:06d}.pose.txt", (4, 4))) for n in numbers])
-    return SevenScenesSequence(root, numbers, K, poses)
+    return SevenScenesSequence(root, numbers, K, K_depth, poses)
 
 
 def rank_sources(seq: SevenScenesSequence, ref: int, candidates: list[int], depth: np.ndarray,
