@@ -9,7 +9,7 @@ export OMP_WAIT_POLICY=PASSIVE
 mkdir -p runs/mixed3
 [ -f runs/mixed3/init.pt ] || git show 98e592e:zipmvs_ros/weights/zipmvs.pt > runs/mixed3/init.pt
 exec nice -n 5 .venv/bin/zipmvs-train --run-dir runs/mixed3 --init runs/mixed3/init.pt \
-  --steps 8000 --lr 3e-4 --batch-size 4 --size 384x512 --crop 128x160 --scale-range 0.7 1.0 \
+  --steps 5000 --lr 3e-4 --batch-size 4 --size 384x512 --crop 128x160 --scale-range 0.7 1.0 \
   --train-scenes 800 --val-scenes 12 --val-size 256x320 --cache-dir runs/mixed/cache \
   --middlebury ../shared/data/middlebury_eval3_q --sevenscenes ../shared/data/sevenscenes_seq --sevenscenes-val 8 \
   --mix synthetic=0.5,middlebury=0.25,sevenscenes=0.25 --bn-recalibrate 40 --validate-every 500 --checkpoint-every 50 \
