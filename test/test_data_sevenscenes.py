@@ -91,6 +91,23 @@ def test_sources_follow_baseline_and_overlap(tmp_path: Path) -> None:
         load_view_set(seq, 10, 30)
 
 
+def test_sources_are_spread_not_adjacent(tmp_path: Path) -> None:
+    _write_sequence(tmp_path / "seq", [0.01 * i for i in range(60)])
+    seq = open_sequence(tmp_path / "seq")
+
+    def gaps(vs) -> list[float]:
+        xs = sorted(f.world_T_cam[0, 3] for f in vs.frames)
+        return list(np.diff(xs))
+
+    best = load_view_set(seq, 30, 5, spread=False)
+    spread = load_view_set(seq, 30, 5)
+    # The plain ranking takes the four sources closest to the 8 % baseline: 2 cm apart in pairs.
+    assert min(gaps(best)) < 0.025
+    # Spread: still the best-ranked source first, and no two views closer than 4 cm (2 % of 2 m).
+    assert spread.frames[1].name == best.frames[1].name
+    assert min(gaps(spread)) >= 0.04, gaps(spread)
+
+
 def test_split_keeps_a_gap(tmp_path: Path) -> None:
     train, val = split_positions(500)
     assert val == list(range(400, 500)) and train[-1] + 20 < val[0]

@@ -181,13 +181,36 @@ def depth_bracket(depth: np.ndarray) -> tuple[float, float]:
     return float(lo / (1.0 + RANGE_MARGIN)), float(hi * (1.0 + RANGE_MARGIN))
 
 
+def spread_sources(seq: SevenScenesSequence, ranked: list[int], need: int, median_depth: float) -> list[int]:
+    """Greedy pick of ``need`` sources from ``ranked`` (best first) that are not near-duplicates
+    of each other: a candidate's rank weight (1 / (1 + rank)) is multiplied by
+    1 - exp(-(b / TARGET_BASELINE)^2), b its smallest camera-centre distance to a source already
+    picked as a share of the reference's median depth."""
+    centres = {c: seq.poses[c][:3, 3] for c in ranked}
+    chosen: list[int] = []
+    while len(chosen) < need:
+        def weight(rank_c: tuple[int, int]) -> float:
+            rank, c = rank_c
+            if not chosen:
+                return 1.0 / (1 + rank)
+            b = min(float(np.linalg.norm(centres[c] - centres[p])) for p in chosen) / median_depth
+            return (1.0 - float(np.exp(-(b / TARGET_BASELINE) ** 2))) / (1 + rank)
+
+        left = [(r, c) for r, c in enumerate(ranked) if c not in chosen]
+        chosen.append(max(left, key=weight)[1])
+    return sorted(chosen, key=ranked.index)
+
+
 def load_view_set(seq: SevenScenesSequence, ref: int, n_views: int, window: tuple[int, int] = (5, 20),
-                  pool: int = 0, rng: np.random.Generator | None = None) -> ViewSet:
+                  pool: int = 0, rng: np.random.Generator | None = None, spread: bool = True) -> ViewSet:
     """Reference ``ref`` with ``n_views - 1`` sources from positions ref ± window[0]..window[1].
 
     Args:
         pool: 0 takes the best sources; k > 0 draws them at random among the k best (training).
         rng: random generator for the draw (required when pool > 0).
+        spread: with pool 0, skip near-duplicate sources (:func:`spread_sources`) rather than
+            taking the ``n_views - 1`` best, which on a slow stretch of video are often adjacent
+            frames on one side of the reference.
     """
     lo, hi = window
     candidates = [ref + s * d for d in range(lo, hi + 1) for s in (-1, 1) if 0 <= ref + s * d < len(seq.numbers)]
@@ -201,6 +224,8 @@ def load_view_set(seq: SevenScenesSequence, ref: int, n_views: int, window: tupl
             raise InputError("load_view_set: pool > 0 needs an rng")
         choice = rng.choice(min(pool, len(ranked)), size=need, replace=False)
         chosen = [ranked[int(i)] for i in sorted(choice)]
+    elif spread:
+        chosen = spread_sources(seq, ranked, need, float(np.nanmedian(ref_frame.depth_gt)))
     else:
         chosen = ranked[:need]
     d_min, d_max = depth_bracket(ref_frame.depth_gt)
