@@ -7,7 +7,9 @@ rendered at --size, real photographs at their native size, both optionally resca
 batches drawn from each source (each batch comes from one source). Validation runs every
 --validate-every steps on the synthetic validation scenes, the held-back Middlebury scenes and
 the held-back 7-Scenes block; the weights with the best mean "within 2 %" are kept in
-RUN_DIR/best.pt (and --export-best).
+RUN_DIR/best.pt (and --export-best). --processes N trains data-parallel in N local processes
+(each with --threads threads and --workers data workers, the batch split between them): on a
+2-core CPU, 2 processes of 1 thread give more samples per second than 1 process of 2 threads.
 
 Example (the command behind the shipped weights is in docs/model.md):
     zipmvs-train --run-dir runs/mixed --steps 4000 --size 384x512 --crop 128x160 \
@@ -16,6 +18,7 @@ Example (the command behind the shipped weights is in docs/model.md):
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 from pathlib import Path
 from typing import NamedTuple
@@ -34,9 +37,10 @@ from zipmvs_ros.data.training_set import (
     ViewSetDataset,
 )
 from zipmvs_ros.errors import ConfigError, ZipMVSError
-from zipmvs_ros.model.checkpoint import load_model, save_checkpoint
+from zipmvs_ros.model.checkpoint import load_model, read_checkpoint, save_checkpoint
 from zipmvs_ros.model.config import ZipMVSConfig
 from zipmvs_ros.tools.cli_common import fail, parse_size, setup_logging
+from zipmvs_ros.training.data_parallel import launch
 from zipmvs_ros.training.loss import LossWeights
 from zipmvs_ros.training.sample_cache import CachedDataset
 from zipmvs_ros.training.trainer import Trainer, TrainSettings
@@ -109,7 +113,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="copy the best-validating weights here whenever they improve")
     p.add_argument("--cache-dir", type=Path, default=None, help="where rendered samples are kept (default RUN_DIR/cache)")
     p.add_argument("--device", default="cpu")
-    p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: default)")
+    p.add_argument("--threads", type=int, default=0, help="torch CPU threads per process (0: default)")
+    p.add_argument("--processes", type=int, default=1,
+                   help="data-parallel training processes (local, gloo over loopback); --batch-size is split between them")
     p.add_argument("--workers", type=int, default=1, help="DataLoader worker processes")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--checkpoint-every", type=int, default=100)
@@ -187,44 +193,84 @@ def build_datasets(args: argparse.Namespace) -> TrainingData:
     return TrainingData(train, val, weights, [name for name, _ in parts])
 
 
+def _settings(args: argparse.Namespace, data: TrainingData) -> TrainSettings:
+    return TrainSettings(
+        steps=args.steps,
+        batch_size=args.batch_size,
+        processes=args.processes,
+        lr=args.lr,
+        seed=args.seed,
+        device=args.device,
+        threads=args.threads,
+        workers=args.workers,
+        checkpoint_every=args.checkpoint_every,
+        validate_every=args.validate_every,
+        bn_recalibration_batches=args.bn_recalibrate,
+        loss_weights=LossWeights(speculative_best=0.5, speculative_choice=0.1) if args.gds_choice_loss else LossWeights(),
+        part_weights=tuple(data.weights) if isinstance(data.train, ConcatDataset) else (),
+    )
+
+
+def _metadata(args: argparse.Namespace, data: TrainingData) -> dict:
+    return {
+        "data": [name for name in SOURCES if name in data.names],
+        "mix": dict(zip(data.names, data.weights)),
+        "crop": list(args.crop) if args.crop else None,
+        "middlebury_val": args.middlebury_val if args.middlebury else None,
+        "family": args.family,
+        "train_scenes": args.train_scenes,
+        "train_size": list(args.size),
+        "views": args.views,
+        "gds_choice_loss": bool(args.gds_choice_loss),
+        "mvsnet": [str(p) for p in args.mvsnet],
+        "processes": args.processes,
+    }
+
+
+def _train(args: argparse.Namespace, data: TrainingData) -> dict[str, float]:
+    """Build the Trainer for these arguments (in this process) and run it; returns the last
+    validation metrics (empty on data-parallel ranks other than 0)."""
+    config = ZipMVSConfig(use_gds=not args.no_gds, ddr_spacing=args.ddr_spacing)
+    trainer = Trainer(args.run_dir, data.train, data.val or None, _settings(args, data), model_config=config,
+                      init_weights=args.init, metadata=_metadata(args, data), export_best=args.export_best)
+    return trainer.run(progress=not args.no_progress)
+
+
+def train_rank(rank: int, args: argparse.Namespace) -> None:
+    """One data-parallel rank (runs in a spawned process): rebuild the data (the parent has
+    rendered every cache already) and train; only rank 0 logs below WARNING."""
+    if rank == 0:
+        setup_logging(args.verbose)
+    else:
+        logging.basicConfig(level=logging.WARNING, format=f"rank {rank} %(levelname)s %(name)s: %(message)s")
+    _train(args, build_datasets(args))
+
+
+def _last_validation(run_dir: Path) -> dict[str, float]:
+    path = run_dir / "val_log.jsonl"
+    if not path.is_file() or not path.read_text().strip():
+        return {}
+    record = json.loads(path.read_text().strip().splitlines()[-1])
+    first = next((v for v in record.values() if isinstance(v, dict)), {})
+    return {**first, "score": record.get("score"), "step": record.get("step")}
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     setup_logging(args.verbose)
     try:
-        train, val, weights, names = build_datasets(args)
-        settings = TrainSettings(
-            steps=args.steps,
-            batch_size=args.batch_size,
-            lr=args.lr,
-            seed=args.seed,
-            device=args.device,
-            threads=args.threads,
-            workers=args.workers,
-            checkpoint_every=args.checkpoint_every,
-            validate_every=args.validate_every,
-            bn_recalibration_batches=args.bn_recalibrate,
-            loss_weights=LossWeights(speculative_best=0.5, speculative_choice=0.1) if args.gds_choice_loss else LossWeights(),
-            part_weights=tuple(weights) if isinstance(train, ConcatDataset) else (),
-        )
-        metadata = {
-            "data": [name for name in SOURCES if name in names],
-            "mix": dict(zip(names, weights)),
-            "crop": list(args.crop) if args.crop else None,
-            "middlebury_val": args.middlebury_val if args.middlebury else None,
-            "family": args.family,
-            "train_scenes": args.train_scenes,
-            "train_size": list(args.size),
-            "views": args.views,
-            "gds_choice_loss": bool(args.gds_choice_loss),
-            "mvsnet": [str(p) for p in args.mvsnet],
-        }
-        config = ZipMVSConfig(use_gds=not args.no_gds, ddr_spacing=args.ddr_spacing)
-        trainer = Trainer(args.run_dir, train, val or None, settings, model_config=config, init_weights=args.init,
-                          metadata=metadata, export_best=args.export_best)
-        metrics = trainer.run(progress=not args.no_progress)
+        data = build_datasets(args)  # in the parent too: caches are rendered once, before any rank starts
+        settings = _settings(args, data)
+        settings.validate()
+        if args.processes > 1:
+            launch(train_rank, args.processes, (args,))
+            metrics = _last_validation(args.run_dir)
+        else:
+            metrics = _train(args, data)
         if args.export is not None:
             model = load_model(args.run_dir / "checkpoint.pt")
-            save_checkpoint(args.export, model, metadata={**metadata, "step": trainer.step, "validation": metrics})
+            step = int(read_checkpoint(args.run_dir / "checkpoint.pt").get("step", 0))
+            save_checkpoint(args.export, model, metadata={**_metadata(args, data), "step": step, "validation": metrics})
             LOG.info("exported weights to %s", args.export)
     except ZipMVSError as exc:
         return fail(str(exc))
@@ -236,4 +282,7 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-__all__ = ["main", "build_parser"]
+__all__ = ["main", "build_parser", "build_datasets", "train_rank"]
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,9 +1,11 @@
-"""Training loop: Adam, the scaled paper schedule, resumable checkpoints, logs, validation."""
+"""Training loop: Adam, the scaled paper schedule, resumable checkpoints, logs, validation;
+single-process or data-parallel over local processes (:mod:`training.data_parallel`)."""
 from __future__ import annotations
 
 import json
 import logging
 import math
+import os
 import random
 import time
 from dataclasses import asdict, dataclass, field
@@ -19,6 +21,7 @@ from zipmvs_ros.data.training_set import MixedBatchSampler
 from zipmvs_ros.model.checkpoint import read_checkpoint, save_checkpoint
 from zipmvs_ros.model.config import ZipMVSConfig
 from zipmvs_ros.model.zipmvs import ZipMVS
+from zipmvs_ros.training import data_parallel
 from zipmvs_ros.training.loss import LossWeights, zipmvs_loss
 from zipmvs_ros.training.metrics import depth_metrics
 from zipmvs_ros.training.schedule import PAPER_EPOCHS, learning_rate
@@ -31,7 +34,8 @@ class TrainSettings:
     """Everything that defines a training run (written into the log and the checkpoint)."""
 
     steps: int = 2000
-    batch_size: int = 2
+    batch_size: int = 2  # the global batch: split evenly over ``processes``
+    processes: int = 1  # data-parallel training processes (tools/train.py --processes)
     lr: float = 1e-3
     seed: int = 0
     device: str = "cpu"
@@ -51,6 +55,8 @@ class TrainSettings:
     def validate(self) -> None:
         if self.steps < 1 or self.batch_size < 1:
             raise ConfigError("steps and batch_size must be >= 1")
+        if self.processes < 1 or self.batch_size % self.processes:
+            raise ConfigError(f"batch size {self.batch_size} must split evenly over {self.processes} processes")
         if not self.lr > 0:
             raise ConfigError("lr must be positive")
 
@@ -105,6 +111,8 @@ def selection_score(metrics: dict[str, dict[str, float]]) -> float:
 
 #: Added to the run's seed for the batches BatchNorm is recalibrated on (not the training stream).
 RECALIBRATION_SEED_OFFSET = 7919
+#: Times the rank, added to the run's seed for each data-parallel rank's batch stream.
+RANK_SEED_OFFSET = 104729
 
 
 def make_loader(dataset: Dataset, settings: TrainSettings, start_step: int, seed_offset: int = 0,
@@ -149,13 +157,19 @@ def recalibrate_batchnorm(model: ZipMVS, loader: DataLoader, batches: int, devic
 class Trainer:
     """Runs and resumes a training job writing into ``run_dir``.
 
-    Files: checkpoint.pt (resumable: weights, optimizer, step), train_log.jsonl (one record per
-    step with loss per level), val_log.jsonl (validation metrics per validation set), best.pt
+    Files (written by rank 0 alone in data-parallel runs): checkpoint.pt (resumable: weights,
+    optimizer, step), train_log.jsonl (one record per step with loss per level, averaged over
+    the ranks), val_log.jsonl (validation metrics per validation set), best.pt
     and best.json (the weights with the best :func:`selection_score` so far, also copied to
     ``export_best`` when given), settings.json.
 
     ``val_set`` is one dataset or a dict of named datasets (samples may differ in size and view
     count between and within them: they are run one at a time).
+
+    Inside a data-parallel group (``settings.processes`` ranks, see
+    :func:`training.data_parallel.launch`) every rank builds a Trainer on the same run folder:
+    each draws its own share of the global batch, gradients are averaged before every
+    optimiser step, and rank 0 alone logs, checkpoints and validates.
     """
 
     def __init__(
@@ -184,6 +198,9 @@ class Trainer:
             self.best_score = float(json.loads(best_json.read_text())["score"])
         self.device = torch.device(settings.device)
         self.metadata = dict(metadata or {})
+        self.rank, self.world = data_parallel.rank(), data_parallel.world_size()
+        if self.world != settings.processes:
+            raise ConfigError(f"settings ask for {settings.processes} processes, the group has {self.world}")
         if settings.threads > 0:
             torch.set_num_threads(settings.threads)
         seed_everything(settings.seed)
@@ -195,9 +212,11 @@ class Trainer:
             self._resume(ckpt)
         elif init_weights is not None:
             self._initialise(init_weights)
-        (self.run_dir / "settings.json").write_text(
-            json.dumps({"settings": asdict(settings), "model": self.model.config.to_dict(), "metadata": self.metadata}, indent=2)
-        )
+        if self.world > 1:
+            data_parallel.broadcast_parameters(self.model)
+        if self.rank == 0:
+            (self.run_dir / "settings.json").write_text(json.dumps(
+                {"settings": asdict(settings), "model": self.model.config.to_dict(), "metadata": self.metadata}, indent=2))
 
     def _initialise(self, path: str | Path) -> None:
         """Start from another run's weights. Parameters of blocks this config drops (e.g. GDS
@@ -230,7 +249,17 @@ class Trainer:
         )
 
     def _loader(self) -> DataLoader:
-        return make_loader(self.train_set, self.settings, self.step)
+        """This rank's batches: its share of the global batch, its own seeded stream."""
+        if self.world == 1:
+            return make_loader(self.train_set, self.settings, self.step)
+        from dataclasses import replace
+
+        per_rank = replace(self.settings, batch_size=self.settings.batch_size // self.world)
+        return make_loader(self.train_set, per_rank, self.step, seed_offset=self.rank * RANK_SEED_OFFSET)
+
+    def _check_in_sync(self) -> None:
+        if self.world > 1 and not data_parallel.parameters_in_sync(self.model, tolerance=1e-6):
+            raise data_parallel.DataParallelError(f"step {self.step}: the ranks' weights differ")
 
     def recalibrate_batchnorm(self, batches: int) -> None:
         """Re-estimate BatchNorm statistics over ``batches`` training batches drawn apart from the
@@ -271,13 +300,15 @@ class Trainer:
         val_every = s.validate_every or epoch_len
         loader = self._loader()
         bar = None
-        if progress:
+        lead = self.rank == 0
+        if progress and lead:
             from tqdm import tqdm
 
             bar = tqdm(total=s.steps, initial=self.step, desc="train", unit="it", dynamic_ncols=True)
         last_val: dict[str, float] = {}
         batches = _infinite(loader)
-        with open(self.run_dir / "train_log.jsonl", "a", encoding="utf-8") as log:
+        log_path = self.run_dir / "train_log.jsonl" if lead else Path(os.devnull)
+        with open(log_path, "a", encoding="utf-8") as log:
             while self.step < s.steps:
                 self.model.train()
                 lr = learning_rate(self.step, s.steps, s.lr)
@@ -289,19 +320,26 @@ class Trainer:
                 loss, terms = zipmvs_loss(out, batch["depth_gt"], batch["mask"], s.loss_weights)
                 self.optimizer.zero_grad(set_to_none=True)
                 loss.backward()
+                loss_value = float(loss.detach())
+                if self.world > 1:
+                    values = torch.tensor([loss_value, *terms.values()], dtype=torch.float64)
+                    averaged = data_parallel.average_gradients(self.model, values).tolist()  # type: ignore[union-attr]
+                    loss_value, terms = averaged[0], dict(zip(terms, averaged[1:]))
                 if s.grad_clip > 0:
                     torch.nn.utils.clip_grad_norm_(self.model.parameters(), s.grad_clip)
                 self.optimizer.step()
                 self.step += 1
-                record = {"step": self.step, "lr": lr, "loss": float(loss.detach()), "time_s": time.perf_counter() - t0, **terms}
+                record = {"step": self.step, "lr": lr, "loss": loss_value, "time_s": time.perf_counter() - t0, **terms}
                 log.write(json.dumps(record) + "\n")
                 log.flush()
                 if bar is not None:
                     bar.update(1)
                     bar.set_postfix(loss=f"{record['loss']:.4f}", refined=f"{terms['refined']:.4f}")
                 if self.step % s.checkpoint_every == 0 or self.step == s.steps:
-                    self.save()
-                if self.val_sets and (self.step % val_every == 0 or self.step == s.steps):
+                    self._check_in_sync()
+                    if lead:
+                        self.save()
+                if lead and self.val_sets and (self.step % val_every == 0 or self.step == s.steps):
                     last_val = self.validate()
         if bar is not None:
             bar.close()
