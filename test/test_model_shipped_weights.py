@@ -1,5 +1,5 @@
-"""The shipped weights reach a known accuracy on fixed held-out synthetic scenes and a held-back
-Middlebury scene (CPU, a few s).
+"""The shipped weights reach a known accuracy on fixed held-out synthetic scenes, a held-back
+Middlebury scene and a held-back 7-Scenes frame (CPU, a few s).
 
 The thresholds below were set from what the weights in zipmvs_ros/weights/ reach, with a margin
 (measured values in the comments). They are floors against regressions (a broken checkpoint, a
@@ -19,12 +19,12 @@ from zipmvs_ros.training.metrics import depth_metrics
 HW = (128, 160)
 VIEWS = 5
 SEED = HELDOUT_SEEDS[1]  #: one fixed held-out scene per family
-# shipped weights (zipmvs.pt: synthetic phases + mixed real-data run, interpolated α = 0.6; 2026-12-15),
+# shipped weights (zipmvs.pt of session 3: a soup of two mixed real-data runs; 2026-12-15),
 # measured at 128x160, 5 views, seed HELDOUT_SEEDS[1]:
-#   space abs_rel 0.077, within 5 % 0.420; ground 0.225, 0.372; object 0.039, 0.812
-MAX_ABS_REL = {"space": 0.10, "ground": 0.30, "object": 0.06}
-MIN_WITHIN_5PCT = {"space": 0.35, "ground": 0.30, "object": 0.72}
-#: abs rel must be at most this share of a constant guess (the bracket's midpoint); measured 0.11 / 0.28 / 0.12
+#   space abs_rel 0.080, within 5 % 0.351; ground 0.183, 0.365; object 0.034, 0.823
+MAX_ABS_REL = {"space": 0.10, "ground": 0.25, "object": 0.05}
+MIN_WITHIN_5PCT = {"space": 0.30, "ground": 0.30, "object": 0.75}
+#: abs rel must be at most this share of a constant guess (the bracket's midpoint); measured 0.12 / 0.23 / 0.10
 MAX_RATIO_TO_CONSTANT = 0.4
 
 
@@ -69,9 +69,10 @@ def test_beats_constant_guess(results: dict, family: str) -> None:
 
 #: A Middlebury 2014 validation scene (never trained on), two views at its native size.
 MIDDLEBURY_SCENE = "Adirondack"
-# measured with the shipped weights (2026-12-15): within 2 % 0.706, abs rel 0.038 (before: 0.539, 0.070)
-MIDDLEBURY_MIN_WITHIN_2PCT = 0.62
-MIDDLEBURY_MAX_ABS_REL = 0.055
+# measured with the shipped weights (2026-12-15, session 3): within 2 % 0.767, abs rel 0.032
+# (session 2: 0.706, 0.038; synthetic-only weights: 0.539, 0.070)
+MIDDLEBURY_MIN_WITHIN_2PCT = 0.70
+MIDDLEBURY_MAX_ABS_REL = 0.045
 
 
 def test_middlebury_validation_scene_floor(shared_data) -> None:  # type: ignore[no-untyped-def]
@@ -99,3 +100,33 @@ def test_middlebury_validation_scene_floor(shared_data) -> None:  # type: ignore
     m = depth_metrics(r.depth, gt)
     assert m["within_2pct"] >= MIDDLEBURY_MIN_WITHIN_2PCT, f"within 2 % {m['within_2pct']:.3f}"
     assert m["abs_rel"] <= MIDDLEBURY_MAX_ABS_REL, f"abs rel {m['abs_rel']:.3f}"
+
+
+#: A 7-Scenes reference of the held-back block (never trained on), 5 views at 640x480.
+SEVENSCENES_POSITION = 470
+# measured with the shipped weights (2026-12-15, session 3): abs rel 0.080, within 5 % 0.424
+SEVENSCENES_MAX_ABS_REL = 0.10
+SEVENSCENES_MIN_WITHIN_5PCT = 0.35
+
+
+def test_sevenscenes_validation_frame_floor(shared_data) -> None:  # type: ignore[no-untyped-def]
+    """Real RGB-D video: abs rel and share within 5 % of Kinect GT on a held-back frame, read
+    through the colour camera's intrinsics (data/sevenscenes.py)."""
+    import torch
+
+    from zipmvs_ros.data.sevenscenes import load_view_set, open_sequence
+
+    root = shared_data / "sevenscenes_seq"
+    if not root.exists():
+        pytest.skip("sevenscenes_seq is not in ../shared/data")
+    vs = load_view_set(open_sequence(root), SEVENSCENES_POSITION, VIEWS)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        est = DepthEstimator.from_weights(None, device="cpu")
+        r = est.estimate(vs.frames[0], vs.frames[1:], vs.depth_min, vs.depth_max)
+    finally:
+        torch.set_num_threads(threads)
+    m = depth_metrics(r.depth, vs.frames[0].depth_gt)
+    assert m["abs_rel"] <= SEVENSCENES_MAX_ABS_REL, f"abs rel {m['abs_rel']:.3f}"
+    assert m["within_5pct"] >= SEVENSCENES_MIN_WITHIN_5PCT, f"within 5 % {m['within_5pct']:.3f}"
