@@ -6,7 +6,7 @@ import torch
 
 from zipmvs_ros.errors import CheckpointError
 from zipmvs_ros.model.zipmvs import ZipMVS
-from zipmvs_ros.training.weight_average import interpolate_state
+from zipmvs_ros.training.weight_average import average_states, interpolate_state
 
 
 def test_interpolation_ends_and_middle() -> None:
@@ -56,3 +56,17 @@ def test_cli_scores_each_alpha_and_exports_the_best(tmp_path) -> None:  # type: 
     load_model(out)
     assert main(["--a", str(tmp_path / "a.pt"), "--b", str(tmp_path / "b.pt"), "--alphas", "x",
                  "--run-dir", str(tmp_path / "run2")]) != 0
+
+
+def test_soup_is_the_uniform_mean() -> None:
+    torch.manual_seed(0)
+    states = [ZipMVS().state_dict() for _ in range(3)]
+    key = next(k for k, v in states[0].items() if v.is_floating_point())
+    for i, st in enumerate(states):
+        st[key] = torch.full_like(st[key], float(i))
+    soup = average_states(states)
+    assert torch.allclose(soup[key], torch.full_like(soup[key], 1.0))
+    other = next(k for k, v in states[0].items() if v.is_floating_point() and k != key)
+    assert torch.allclose(soup[other], (states[0][other] + states[1][other] + states[2][other]) / 3, atol=1e-6)
+    with pytest.raises(CheckpointError):
+        average_states([])

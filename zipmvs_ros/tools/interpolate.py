@@ -35,7 +35,7 @@ from zipmvs_ros.training.trainer import (
     seed_everything,
     selection_score,
 )
-from zipmvs_ros.training.weight_average import interpolate_state
+from zipmvs_ros.training.weight_average import average_states, interpolate_state
 
 LOG = logging.getLogger("zipmvs.interpolate")
 
@@ -46,7 +46,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.description = __doc__
     p.formatter_class = argparse.RawDescriptionHelpFormatter
     p.add_argument("--a", type=Path, required=True, help="first checkpoint (alpha = 0)")
-    p.add_argument("--b", type=Path, required=True, help="second checkpoint (alpha = 1)")
+    p.add_argument("--b", type=Path, required=True, nargs="+",
+                   help="second checkpoint (alpha = 1); several: their uniform average (a weight soup)")
     p.add_argument("--alphas", default="0,0.25,0.5,0.75,1", help="comma-separated interpolation factors in [0, 1]")
     return p
 
@@ -67,7 +68,7 @@ def main(argv: list[str] | None = None) -> int:
         if not data.val:
             raise ConfigError("no validation set: give --val-scenes > 0, --middlebury or --sevenscenes")
         state_a = read_checkpoint(args.a)["state_dict"]
-        state_b = read_checkpoint(args.b)["state_dict"]
+        state_b = average_states([read_checkpoint(path)["state_dict"] for path in args.b])
         settings = TrainSettings(steps=1, batch_size=args.batch_size, workers=0, seed=args.seed,
                                  part_weights=tuple(data.weights) if len(data.weights) > 1 else ())
         device = torch.device(args.device)
@@ -84,7 +85,7 @@ def main(argv: list[str] | None = None) -> int:
             metrics = {name: evaluate_dataset(model, ds, device) for name, ds in data.val.items()}
             score = selection_score(metrics)
             path = args.run_dir / f"alpha_{alpha}.pt"
-            save_checkpoint(path, model, metadata={"interpolation": {"a": str(args.a), "b": str(args.b), "alpha": alpha},
+            save_checkpoint(path, model, metadata={"interpolation": {"a": str(args.a), "b": [str(b) for b in args.b], "alpha": alpha},
                                                            "validation": metrics, "selection_score": score})
             results[str(alpha)] = {"score": score, **metrics}
             LOG.info("alpha %.2f: score %.4f %s", alpha, score,

@@ -30,3 +30,19 @@ def interpolate_state(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor], al
             raise CheckpointError(f"{key}: shapes {tuple(va.shape)} and {tuple(vb.shape)} differ")
         out[key] = torch.lerp(va.float(), vb.float(), alpha).to(vb.dtype) if vb.is_floating_point() else vb.clone()
     return out
+
+
+def average_states(states: list[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
+    """Uniform average of several states of one architecture (a "weight soup", Wortsman et al.,
+    ICML 2022) for float tensors (a running mean of float32 lerps); the last state's value for the
+    others.
+
+    Raises:
+        CheckpointError: no states, or states that differ in keys or shapes.
+    """
+    if not states:
+        raise CheckpointError("average_states needs at least one state")
+    out = dict(states[0])
+    for n, state in enumerate(states[1:], start=2):
+        out = interpolate_state(out, state, 1.0 / n)  # running mean: checks keys and shapes too
+    return out
