@@ -4,6 +4,8 @@
 # depth registered onto the colour grid (data/sevenscenes.py; sessions 1-2 trained on 7-Scenes with
 # the depth camera's K for the colour images). Resumable: re-running resumes runs/mixed3/checkpoint.pt.
 # runs/mixed/cache holds the 800 synthetic 384x512 training scenes (rendered on first use).
+# As run: --steps was 8000 until step 200 and 5600 until step 300 (before any decay, so the schedule
+# equals a plain 5000-step run); steps 150-200 ran with --threads 2 (no faster than 1).
 cd "$(dirname "$0")/../../.."
 export OMP_WAIT_POLICY=PASSIVE
 mkdir -p runs/mixed3
