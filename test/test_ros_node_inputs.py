@@ -95,6 +95,7 @@ def test_compressed_odometry_and_extrinsic(robot_bag: tuple[Path, list], ctx: rc
     clouds = {stamp_to_ns(m.header.stamp): m for m in probe.points}
     assert len(depth) >= 2, log[-3000:]
     shares = []
+    checked_clouds = 0
     for msg in depth:
         frame = by_stamp[stamp_to_ns(msg.header.stamp)]
         d = image_to_depth(msg)
@@ -102,7 +103,9 @@ def test_compressed_odometry_and_extrinsic(robot_bag: tuple[Path, list], ctx: rc
         valid = np.isfinite(gt) & (gt > 0) & np.isfinite(d)
         shares.append(float(np.mean(np.abs(d[valid] - gt[valid]) <= 0.1 * gt[valid])))
         xyz_w, _ = pointcloud2_to_xyz_rgb(clouds[stamp_to_ns(msg.header.stamp)])
-        assert xyz_w.shape[0] > 0
+        if xyz_w.shape[0] == 0:
+            continue  # no pixel above points.min_confidence on this frame: an empty cloud is published
+        checked_clouds += 1
         # The node turned world_T_body into the optical frame's pose: in the GT optical frame each point's
         # z is a depth of the map (a wrong extrinsic would put them metres off).
         cam_T_world = invert_pose(frame.world_T_cam)
@@ -113,5 +116,7 @@ def test_compressed_odometry_and_extrinsic(robot_bag: tuple[Path, list], ctx: rc
         u = np.clip(np.floor((uvw[:, 0] / uvw[:, 2] + 0.5) * scale[0]).astype(int), 0, INFER_HW[1] - 1)
         v = np.clip(np.floor((uvw[:, 1] / uvw[:, 2] + 0.5) * scale[1]).astype(int), 0, INFER_HW[0] - 1)
         np.testing.assert_allclose(pts[:, 2], d[v, u], rtol=2e-3)
-    print(f"compressed/Odometry/extrinsic: {len(depth)} depth maps, share within 10 % of GT {np.round(shares, 3)}")
+    assert checked_clouds >= 1, f"every one of {len(depth)} clouds was empty"
+    print(f"compressed/Odometry/extrinsic: {len(depth)} depth maps ({checked_clouds} non-empty clouds), "
+          f"share within 10 % of GT {np.round(shares, 3)}")
     assert float(np.median(shares)) > 0.1
