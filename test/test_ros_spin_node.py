@@ -7,7 +7,7 @@ import sys
 import textwrap
 from pathlib import Path
 
-# The executor's spin checks "context ok?" and then builds a wait set; a SIGINT between the two shuts
+# spin_node checks "context ok?" and then the executor builds a wait set; a SIGINT between the two shuts
 # the context down and rclpy raises RCLError from the wait set (seen in CI on the README test). The
 # script below puts rclpy.shutdown() exactly there and lets rclpy raise what it really raises.
 RACE = textwrap.dedent("""
@@ -17,11 +17,13 @@ RACE = textwrap.dedent("""
     from rclpy.node import Node
     from zipmvs_ros.ros.node import spin_node
 
-    def spin(self):
-        rclpy.shutdown()
-        self.spin_once(timeout_sec=0.1)
+    original = executors.SingleThreadedExecutor.spin_once
 
-    executors.SingleThreadedExecutor.spin = spin
+    def spin_once(self, timeout_sec=None):
+        rclpy.shutdown()
+        original(self, timeout_sec=timeout_sec)
+
+    executors.SingleThreadedExecutor.spin_once = spin_once
     sys.exit(spin_node(lambda: Node("spin_race_probe"), "spin_race_probe", []))
 """)
 

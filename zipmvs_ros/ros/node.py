@@ -687,6 +687,10 @@ class ZipMVSNode(ZipMVSBase, Node):
         self._activate()
 
 
+#: longest wait of spin_node's executor before it re-checks that the context is still valid.
+SPIN_CHECK_S = 0.5
+
+
 def spin_node(make_node: Callable[[], Node], program: str, argv: list[str] | None = None) -> int:
     """Init rclpy, build the node, spin until Ctrl-C or SIGTERM, clean up; returns the exit status.
 
@@ -709,7 +713,11 @@ def spin_node(make_node: Callable[[], Node], program: str, argv: list[str] | Non
         node = make_node()
         executor = SingleThreadedExecutor()
         executor.add_node(node)
-        executor.spin()
+        # Bounded waits rather than executor.spin(): the loop re-checks the context twice a second,
+        # so a stop request can never be lost to a missed executor wake-up (seen once in a test:
+        # a finalised lifecycle node ignored SIGINT for 30 s).
+        while rclpy.ok():
+            executor.spin_once(timeout_sec=SPIN_CHECK_S)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except RCLError:
