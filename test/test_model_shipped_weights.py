@@ -67,6 +67,24 @@ def test_beats_constant_guess(results: dict, family: str) -> None:
     assert m["within_5pct"] > const["within_5pct"]
 
 
+def _shipped_metrics(vs) -> dict[str, float]:  # type: ignore[no-untyped-def]
+    """Metrics of the shipped weights on a view set at its native size (one torch thread), against
+    its reference GT (resized with nearest neighbour where the network's output size differs)."""
+    import torch
+
+    from zipmvs_ros.data.mvsnet_format import resize_nearest
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        est = DepthEstimator.from_weights(None, device="cpu")
+        r = est.estimate(vs.frames[0], vs.frames[1:], vs.depth_min, vs.depth_max)
+    finally:
+        torch.set_num_threads(threads)
+    gt = vs.frames[0].depth_gt
+    return depth_metrics(r.depth, gt if gt.shape == r.depth.shape else resize_nearest(gt, r.depth.shape))
+
+
 #: A Middlebury 2014 validation scene (never trained on), two views at its native size.
 MIDDLEBURY_SCENE = "Adirondack"
 # measured with the shipped weights (2026-12-15, session 3): within 2 % 0.767, abs rel 0.032
@@ -77,27 +95,13 @@ MIDDLEBURY_MAX_ABS_REL = 0.045
 
 def test_middlebury_validation_scene_floor(shared_data) -> None:  # type: ignore[no-untyped-def]
     """Real photographs: the shipped weights' share of GT pixels within 2 % on a held-back scene."""
-    import torch
-
     from zipmvs_ros.data.middlebury_stereo import load_scenes
 
     root = shared_data / "middlebury_eval3_q"
     if not root.exists():
         pytest.skip("middlebury_eval3_q is not in ../shared/data")
     (vs,) = load_scenes(root, [MIDDLEBURY_SCENE])
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        est = DepthEstimator.from_weights(None, device="cpu")
-        r = est.estimate(vs.frames[0], vs.frames[1:], vs.depth_min, vs.depth_max)
-    finally:
-        torch.set_num_threads(threads)
-    gt = vs.frames[0].depth_gt
-    if gt.shape != r.depth.shape:
-        from zipmvs_ros.data.mvsnet_format import resize_nearest
-
-        gt = resize_nearest(gt, r.depth.shape)
-    m = depth_metrics(r.depth, gt)
+    m = _shipped_metrics(vs)
     assert m["within_2pct"] >= MIDDLEBURY_MIN_WITHIN_2PCT, f"within 2 % {m['within_2pct']:.3f}"
     assert m["abs_rel"] <= MIDDLEBURY_MAX_ABS_REL, f"abs rel {m['abs_rel']:.3f}"
 
@@ -112,21 +116,11 @@ SEVENSCENES_MIN_WITHIN_5PCT = 0.35
 def test_sevenscenes_validation_frame_floor(shared_data) -> None:  # type: ignore[no-untyped-def]
     """Real RGB-D video: abs rel and share within 5 % of Kinect GT on a held-back frame, read
     through the colour camera's intrinsics (data/sevenscenes.py)."""
-    import torch
-
     from zipmvs_ros.data.sevenscenes import load_view_set, open_sequence
 
     root = shared_data / "sevenscenes_seq"
     if not root.exists():
         pytest.skip("sevenscenes_seq is not in ../shared/data")
-    vs = load_view_set(open_sequence(root), SEVENSCENES_POSITION, VIEWS)
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        est = DepthEstimator.from_weights(None, device="cpu")
-        r = est.estimate(vs.frames[0], vs.frames[1:], vs.depth_min, vs.depth_max)
-    finally:
-        torch.set_num_threads(threads)
-    m = depth_metrics(r.depth, vs.frames[0].depth_gt)
+    m = _shipped_metrics(load_view_set(open_sequence(root), SEVENSCENES_POSITION, VIEWS))
     assert m["abs_rel"] <= SEVENSCENES_MAX_ABS_REL, f"abs rel {m['abs_rel']:.3f}"
     assert m["within_5pct"] >= SEVENSCENES_MIN_WITHIN_5PCT, f"within 5 % {m['within_5pct']:.3f}"

@@ -186,19 +186,16 @@ def spread_sources(seq: SevenScenesSequence, ranked: list[int], need: int, media
     of each other: a candidate's rank weight (1 / (1 + rank)) is multiplied by
     1 - exp(-(b / TARGET_BASELINE)^2), b its smallest camera-centre distance to a source already
     picked as a share of the reference's median depth."""
-    centres = {c: seq.poses[c][:3, 3] for c in ranked}
+    rank = {c: r for r, c in enumerate(ranked)}
+    nearest = {c: np.inf for c in ranked}  # b of every candidate (inf before the first pick)
     chosen: list[int] = []
-    while len(chosen) < need:
-        def weight(rank_c: tuple[int, int]) -> float:
-            rank, c = rank_c
-            if not chosen:
-                return 1.0 / (1 + rank)
-            b = min(float(np.linalg.norm(centres[c] - centres[p])) for p in chosen) / median_depth
-            return (1.0 - float(np.exp(-(b / TARGET_BASELINE) ** 2))) / (1 + rank)
-
-        left = [(r, c) for r, c in enumerate(ranked) if c not in chosen]
-        chosen.append(max(left, key=weight)[1])
-    return sorted(chosen, key=ranked.index)
+    for _ in range(need):
+        pick = max((c for c in ranked if c not in chosen),
+                   key=lambda c: (1.0 - float(np.exp(-(nearest[c] / TARGET_BASELINE) ** 2))) / (1 + rank[c]))
+        chosen.append(pick)
+        for c in ranked:
+            nearest[c] = min(nearest[c], float(np.linalg.norm(seq.poses[c][:3, 3] - seq.poses[pick][:3, 3])) / median_depth)
+    return sorted(chosen, key=rank.__getitem__)
 
 
 def load_view_set(seq: SevenScenesSequence, ref: int, n_views: int, window: tuple[int, int] = (5, 20),

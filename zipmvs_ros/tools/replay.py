@@ -77,10 +77,8 @@ def main(argv: list[str] | None = None) -> int:
         stats = node.play(executor)
         print(f"zipmvs-replay: published {stats.published} messages in {stats.passes} pass(es), "
               f"{stats.wall_s:.2f} s")
-    except (KeyboardInterrupt, ExternalShutdownException):
-        print("zipmvs-replay: stopped", file=sys.stderr)
-    except RCLError:
-        if rclpy.ok():  # a real failure; otherwise Ctrl-C shut the context down mid-publish or mid-wait
+    except (KeyboardInterrupt, ExternalShutdownException, RCLError) as err:
+        if isinstance(err, RCLError) and rclpy.ok():  # a real failure, not Ctrl-C shutting the context mid-call
             raise
         print("zipmvs-replay: stopped", file=sys.stderr)
     except ZipMVSError as err:

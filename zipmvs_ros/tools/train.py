@@ -248,9 +248,10 @@ def train_rank(rank: int, args: argparse.Namespace) -> None:
 
 def _last_validation(run_dir: Path) -> dict[str, float]:
     path = run_dir / "val_log.jsonl"
-    if not path.is_file() or not path.read_text().strip():
+    lines = path.read_text().strip().splitlines() if path.is_file() else []
+    if not lines:
         return {}
-    record = json.loads(path.read_text().strip().splitlines()[-1])
+    record = json.loads(lines[-1])
     first = next((v for v in record.values() if isinstance(v, dict)), {})
     return {**first, "score": record.get("score"), "step": record.get("step")}
 

@@ -8,7 +8,7 @@ import math
 import os
 import random
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -249,11 +249,8 @@ class Trainer:
         )
 
     def _loader(self) -> DataLoader:
-        """This rank's batches: its share of the global batch, its own seeded stream."""
-        if self.world == 1:
-            return make_loader(self.train_set, self.settings, self.step)
-        from dataclasses import replace
-
+        """This rank's batches: its share of the global batch, its own seeded stream (one process:
+        the whole batch, the run's seed)."""
         per_rank = replace(self.settings, batch_size=self.settings.batch_size // self.world)
         return make_loader(self.train_set, per_rank, self.step, seed_offset=self.rank * RANK_SEED_OFFSET)
 
