@@ -2,11 +2,20 @@
 # Mixed run 4 (started 2026-12-15 at the end of session 3, meant to be resumed by later sessions):
 # data-parallel over 2 local processes (1 torch thread + 1 data worker each, batch 4 = 2 per rank),
 # from the session-3 shipped weights (commit 1710f7d), 7-Scenes with its colour intrinsics.
-# Resumable: re-running resumes runs/mixed4/checkpoint.pt.
+# Resumable: re-running resumes runs/mixed4/checkpoint.pt. Session 3 stopped it at step 750
+# (validation at step 500: score 0.410, below the 0.431 the shipped soup scored in the session-3
+# scan on the same validation sets, so best.pt here is not shipped).
 cd "$(dirname "$0")/../../.."
 export OMP_WAIT_POLICY=PASSIVE
 mkdir -p runs/mixed4
 [ -f runs/mixed4/init.pt ] || git show 1710f7d:zipmvs_ros/weights/zipmvs.pt > runs/mixed4/init.pt
+# A fresh machine has no runs/: resume from the state committed beside this script (step 750 of
+# session 3: checkpoint with optimizer, best weights, logs). A local, newer run folder wins.
+if [ ! -f runs/mixed4/checkpoint.pt ]; then
+  for f in checkpoint.pt best.pt best.json train_log.jsonl val_log.jsonl; do
+    cp docs/training/mixed4/$f runs/mixed4/$f
+  done
+fi
 exec nice -n 5 .venv/bin/zipmvs-train --run-dir runs/mixed4 --init runs/mixed4/init.pt --processes 2 \
   --steps 10000 --lr 3e-4 --batch-size 4 --size 384x512 --crop 128x160 --scale-range 0.7 1.0 \
   --train-scenes 800 --val-scenes 12 --val-size 256x320 --cache-dir runs/mixed/cache \
