@@ -9,7 +9,7 @@ setup(
     name=PACKAGE,
     version="0.1.0",
     packages=find_packages(include=[PACKAGE, f"{PACKAGE}.*"]),
-    package_data={PACKAGE: ["weights/*.pt"], f"{PACKAGE}.core": ["*.json"]},
+    package_data={PACKAGE: ["weights/*.pt"], f"{PACKAGE}.core": ["*.json"], f"{PACKAGE}.model": ["csrc/*.cpp"]},
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
@@ -25,6 +25,9 @@ setup(
         "opencv-python-headless>=4.8",
         "mcap>=1.1",
         "rosbags>=0.10",
+        # Builds the fused CPU sweep kernel (model/csrc) through torch's C++ extension loader,
+        # which needs ninja; without it (or gcc) inference runs the eager path.
+        "ninja>=1.11",
     ],
     extras_require={
         # Training data: scikit-image ships real photographs used as textures; tqdm draws progress.

@@ -25,6 +25,7 @@ from zipmvs_ros.model.bn_folding import fold_batchnorm
 from zipmvs_ros.model.checkpoint import load_model
 from zipmvs_ros.model.export import ExportSpec
 from zipmvs_ros.model.inference import DTYPES, predict
+from zipmvs_ros.model.sweep_kernel import load_sweep_kernel
 from zipmvs_ros.model.zipmvs import ZipMVS
 
 LOG = logging.getLogger(__name__)
@@ -90,6 +91,8 @@ class DepthEstimator:
         onnx_path: onnxruntime only: a graph written by ``zipmvs-export`` (fixes the inference
             size and view count); None exports the network in memory per (size, views).
         threads: onnxruntime intra-op threads (0: torch's thread count).
+        sweep_kernel: torch backend on the CPU in fp32: run warp + group correlation as the fused
+            kernel (model/sweep_kernel.py; compiled on first use, eager where it can't be built).
     """
 
     def __init__(
@@ -106,6 +109,7 @@ class DepthEstimator:
         backend: str = "torch",
         onnx_path: str | Path | None = None,
         threads: int = 0,
+        sweep_kernel: bool = True,
     ) -> None:
         if backend not in BACKENDS:
             raise ConfigError(f"backend must be one of {BACKENDS}, got {backend!r}")
@@ -122,6 +126,8 @@ class DepthEstimator:
             raise ConfigError(f"inference size must be at least 16x16, got {inference_hw}")
         # Inference copy with BatchNorm folded into the convolutions (same result, less work).
         self.model = fold_batchnorm(model).to(self.device)
+        fused = sweep_kernel and backend == "torch" and self.device.type == "cpu" and dtype == "fp32"
+        self.model.use_sweep_kernel = fused and load_sweep_kernel() is not None
         self.dtype = dtype
         self.inference_hw = tuple(inference_hw) if inference_hw is not None else None
         self.max_dim = max_dim

@@ -12,7 +12,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-_MIN_Z = 1e-4
+MIN_Z = 1e-4  # points nearer the source camera's plane than this are invalid
 
 
 @dataclass
@@ -73,7 +73,7 @@ def warp_features(src_feature: torch.Tensor, geometry: WarpGeometry, depth: torc
     hs, ws = geometry.hw_src
     pts = geometry.rays.unsqueeze(2) * depth.reshape(b, 1, d, h * w).float() + geometry.offset.unsqueeze(3)
     z = pts[:, 2]
-    valid = z > _MIN_Z
+    valid = z > MIN_Z
     z = torch.where(valid, z, torch.ones_like(z))
     u = pts[:, 0] / z
     v = pts[:, 1] / z

@@ -16,6 +16,7 @@ from torch.nn import functional as F
 from zipmvs_ros.errors import InputError
 from zipmvs_ros.model.config import ZipMVSConfig
 from zipmvs_ros.model.cost_volume import (
+    MIN_Z,
     ViewWeightNet,
     chunk_size,
     group_correlation,
@@ -29,6 +30,7 @@ from zipmvs_ros.model.hypotheses import DifferentiableDepthRange, uniform_invers
 from zipmvs_ros.model.refine import DepthRefinement
 from zipmvs_ros.model.regression import hypothesis_confidence, regress_depth
 from zipmvs_ros.model.regularization import CostRegularization
+from zipmvs_ros.model.sweep_kernel import SUPPORTED, SweepKernel, fused_group_correlation, load_sweep_kernel
 
 class SourceFeatures:
     """Source-view pyramid features per the config's ``source_features`` mode.
@@ -130,6 +132,9 @@ class ZipMVS(nn.Module):
                     cfg.gds_hidden,
                 )
         self.refine = DepthRefinement()
+        # Inference on the CPU may run warp + correlation as one fused kernel (sweep_kernel.py);
+        # set by DepthEstimator, used only where autograd is off. Training never sees it.
+        self.use_sweep_kernel = False
 
     # ------------------------------------------------------------------ helpers
     @staticmethod
@@ -175,7 +180,9 @@ class ZipMVS(nn.Module):
         groups = cfg.groups[level - 1]
         b, d, h, w = hypotheses.shape
         K_l = level_intrinsics(Ks, level)
-        step = chunk_size(ref_feature.shape[1], (h, w), b, cfg.warp_chunk_mb)
+        kernel = self._sweep_kernel(ref_feature, groups)
+        # The fused kernel writes G channels per hypothesis, the eager warp C.
+        step = chunk_size(groups if kernel is not None else ref_feature.shape[1], (h, w), b, cfg.warp_chunk_mb)
         weighted_sum: torch.Tensor | None = None
         weight_sum: torch.Tensor | None = None
         used_weights: list[torch.Tensor] = []
@@ -185,9 +192,13 @@ class ZipMVS(nn.Module):
             parts: list[torch.Tensor] = []
             weight: torch.Tensor | None = None
             for start in range(0, d, step):
-                warped = warp_features(src, geom, hypotheses[:, start : start + step])
-                corr = group_correlation(ref_feature, warped, groups)
-                del warped
+                hyp = hypotheses[:, start : start + step]
+                if kernel is not None:
+                    corr = fused_group_correlation(kernel, ref_feature, src, geom.rays, geom.offset, hyp, groups, MIN_Z)
+                else:
+                    warped = warp_features(src, geom, hyp)
+                    corr = group_correlation(ref_feature, warped, groups)
+                    del warped
                 if view_weights is None:
                     wpart = self.view_weights(corr)
                     weight = wpart if weight is None else torch.maximum(weight, wpart)
@@ -211,6 +222,16 @@ class ZipMVS(nn.Module):
             del contrib, src, geom
         assert weighted_sum is not None and weight_sum is not None
         return weighted_sum / weight_sum.clamp_min(1e-6).unsqueeze(2), used_weights
+
+    def _sweep_kernel(self, ref_feature: torch.Tensor, groups: int) -> SweepKernel | None:
+        """The fused warp + correlation op when enabled and applicable here, else None."""
+        if not self.use_sweep_kernel or torch.is_grad_enabled():
+            return None
+        if ref_feature.device.type != "cpu" or ref_feature.dtype != torch.float32:
+            return None
+        if (ref_feature.shape[1], groups) not in SUPPORTED:
+            return None
+        return load_sweep_kernel()
 
     def _regress(self, level: int, cost: torch.Tensor, hypotheses: torch.Tensor) -> tuple[torch.Tensor, ...]:
         logits = self.regularizers[str(level)](cost)

@@ -1,0 +1,172 @@
+"""The fused plane-sweep kernel against the eager warp + group correlation, and where it is used."""
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+import pytest
+import torch
+
+from zipmvs_ros.core.frame import Frame
+from zipmvs_ros.core.pipeline import DepthEstimator
+from zipmvs_ros.model import sweep_kernel as sk
+from zipmvs_ros.model.config import ZipMVSConfig
+from zipmvs_ros.model.cost_volume import MIN_Z, group_correlation, make_geometry, warp_features
+from zipmvs_ros.model.export import DepthConfidenceNet
+from zipmvs_ros.model.inference import predict
+from zipmvs_ros.model.zipmvs import ZipMVS
+
+
+@pytest.fixture(scope="module")
+def kernel() -> sk.SweepKernel:
+    op = sk.load_sweep_kernel()
+    if op is None:
+        pytest.fail("the fused sweep kernel did not build (gcc and ninja are installed by make test)")
+    return op
+
+
+def _geometry(b: int, h: int, w: int, hs: int, ws: int, seed: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Per-batch cameras with a sideways and forward baseline: some projections leave the source
+    image, and with a source camera placed in front of part of the scene some points fall behind it."""
+    g = torch.Generator().manual_seed(seed)
+    K_ref = torch.tensor([[w * 0.9, 0.0, (w - 1) / 2], [0.0, w * 0.9, (h - 1) / 2], [0.0, 0.0, 1.0]]).repeat(b, 1, 1)
+    K_src = torch.tensor([[ws * 0.8, 0.0, (ws - 1) / 2], [0.0, ws * 0.8, (hs - 1) / 2], [0.0, 0.0, 1.0]]).repeat(b, 1, 1)
+    T = torch.eye(4).repeat(b, 1, 1)
+    T[:, 0, 3] = -0.4 + 0.2 * torch.rand(b, generator=g)
+    T[:, 1, 3] = 0.1 * torch.rand(b, generator=g)
+    T[:, 2, 3] = -1.5  # source camera 1.5 in front of the reference: depths below 1.5 are behind it
+    yaw = 0.1 * torch.rand(b, generator=g)
+    T[:, 0, 0], T[:, 0, 2], T[:, 2, 0], T[:, 2, 2] = yaw.cos(), yaw.sin(), -yaw.sin(), yaw.cos()
+    return K_ref, K_src, T
+
+
+@pytest.mark.parametrize("c, groups, d", [(64, 8, 12), (32, 8, 5), (16, 8, 5), (16, 4, 3), (8, 8, 2)])
+def test_kernel_equals_eager_warp_and_correlation(kernel: sk.SweepKernel, c: int, groups: int, d: int) -> None:
+    b, h, w, hs, ws = 2, 12, 17, 14, 15
+    g = torch.Generator().manual_seed(c * 10 + groups)
+    ref = torch.randn(b, c, h, w, generator=g)
+    src = torch.randn(b, c, hs, ws, generator=g)
+    K_ref, K_src, T = _geometry(b, h, w, hs, ws, seed=c)
+    geom = make_geometry(K_ref, K_src, T, (h, w), (hs, ws))
+    depth = 0.5 + 6.0 * torch.rand(b, d, h, w, generator=g)
+    with torch.inference_mode():
+        expected = group_correlation(ref, warp_features(src, geom, depth), groups)
+        got = sk.fused_group_correlation(kernel, ref, src, geom.rays, geom.offset, depth, groups, MIN_Z)
+    assert got.shape == (b, groups, d, h, w)
+    # The geometry covers all three cases the kernel distinguishes.
+    z = (geom.rays.unsqueeze(2) * depth.reshape(b, 1, d, h * w) + geom.offset.unsqueeze(3))[:, 2]
+    assert bool((z <= MIN_Z).any()) and bool((z > MIN_Z).any())
+    assert bool((expected == 0).any()) and bool((expected != 0).float().mean() > 0.3)
+    torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-5)
+
+
+def test_kernel_accepts_channels_last_inputs(kernel: sk.SweepKernel) -> None:
+    b, c, h, w = 1, 32, 10, 13
+    g = torch.Generator().manual_seed(3)
+    ref = torch.randn(b, c, h, w, generator=g).contiguous(memory_format=torch.channels_last)
+    src = torch.randn(b, c, h, w, generator=g).contiguous(memory_format=torch.channels_last)
+    K_ref, K_src, T = _geometry(b, h, w, h, w, seed=4)
+    geom = make_geometry(K_ref, K_src, T, (h, w), (h, w))
+    depth = 2.0 + torch.rand(b, 5, h, w, generator=g)
+    with torch.inference_mode():
+        expected = group_correlation(ref, warp_features(src, geom, depth), 8)
+        got = sk.fused_group_correlation(kernel, ref, src, geom.rays, geom.offset, depth, 8, MIN_Z)
+    torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-5)
+
+
+def _inputs(v: int = 3, h: int = 64, w: int = 80) -> tuple[torch.Tensor, ...]:
+    g = torch.Generator().manual_seed(0)
+    images = torch.rand(1, v, 3, h, w, generator=g)
+    K = torch.tensor([[70.0, 0.0, (w - 1) / 2], [0.0, 70.0, (h - 1) / 2], [0.0, 0.0, 1.0]]).expand(1, v, 3, 3).clone()
+    poses = torch.eye(4, dtype=torch.float64).expand(1, v, 4, 4).clone()
+    for i in range(v):
+        poses[0, i, 0, 3] = 0.08 * i
+    return images, K, poses, torch.tensor([0.5]), torch.tensor([6.0])
+
+
+def test_network_with_kernel_gives_the_eager_depth(kernel: sk.SweepKernel) -> None:
+    torch.manual_seed(0)
+    model = ZipMVS(ZipMVSConfig()).eval()
+    eager = predict(model, *_inputs())
+    model.use_sweep_kernel = True
+    fused = predict(model, *_inputs())
+    torch.testing.assert_close(fused.depth, eager.depth, rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(fused.confidence, eager.confidence, rtol=1e-4, atol=1e-4)
+
+
+def test_kernel_is_not_used_under_autograd(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Training keeps the eager path (the kernel has no backward), even with the switch on."""
+    torch.manual_seed(0)
+    model = ZipMVS(ZipMVSConfig())
+    model.use_sweep_kernel = True
+
+    def refuse() -> None:
+        raise AssertionError("the kernel was requested under autograd")
+
+    monkeypatch.setattr("zipmvs_ros.model.zipmvs.load_sweep_kernel", refuse)
+    out = model(*_inputs(h=32, w=48))
+    out.depth.mean().backward()
+    assert model.fpn.parameters().__next__().grad is not None
+
+
+def test_unsupported_channel_counts_fall_back_to_eager() -> None:
+    model = ZipMVS(ZipMVSConfig())
+    model.use_sweep_kernel = True
+    with torch.inference_mode():
+        assert model._sweep_kernel(torch.zeros(1, 24, 4, 4), 8) is None
+        assert model._sweep_kernel(torch.zeros(1, 16, 4, 4, dtype=torch.float64), 8) is None
+
+
+def test_build_failure_is_a_warning_and_none(monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture) -> None:
+    from torch.utils import cpp_extension
+
+    def broken(*args: object, **kwargs: object) -> None:
+        raise RuntimeError("Error building extension 'zipmvs_sweep_kernel'")
+
+    monkeypatch.setattr(cpp_extension, "load", broken)
+    with caplog.at_level(logging.WARNING):
+        assert sk.load_sweep_kernel.__wrapped__() is None
+    assert "eager" in caplog.text
+
+
+def test_ninja_of_this_environment_is_put_on_path(monkeypatch: pytest.MonkeyPatch) -> None:
+    import os
+    import sys
+    from pathlib import Path
+
+    monkeypatch.setattr(sk.shutil, "which", lambda name: None)
+    monkeypatch.setenv("PATH", "/nowhere")
+    with sk._ninja_on_path():
+        assert os.environ["PATH"].split(os.pathsep)[0] == str(Path(sys.executable).parent)
+    assert os.environ["PATH"] == "/nowhere"
+
+
+def _frames() -> list[Frame]:
+    images, K, poses, _, _ = _inputs(v=3, h=48, w=64)
+    return [
+        Frame((images[0, i].permute(1, 2, 0).numpy() * 255).astype(np.uint8), K[0, i].double().numpy(), poses[0, i].numpy())
+        for i in range(3)
+    ]
+
+
+def test_depth_estimator_uses_the_kernel_on_cpu_and_can_do_without(kernel: sk.SweepKernel, monkeypatch: pytest.MonkeyPatch) -> None:
+    torch.manual_seed(0)
+    model = ZipMVS(ZipMVSConfig()).eval()
+    fused = DepthEstimator(model, inference_hw=(48, 64))
+    eager = DepthEstimator(model, inference_hw=(48, 64), sweep_kernel=False)
+    assert fused.model.use_sweep_kernel and not eager.model.use_sweep_kernel
+    frames = _frames()
+    a = fused.estimate(frames[0], frames[1:], 0.5, 6.0)
+    b = eager.estimate(frames[0], frames[1:], 0.5, 6.0)
+    np.testing.assert_allclose(a.depth, b.depth, rtol=1e-4)
+    # No compiler on the robot: the estimator runs the eager path.
+    monkeypatch.setattr("zipmvs_ros.core.pipeline.load_sweep_kernel", lambda: None)
+    without = DepthEstimator(model, inference_hw=(48, 64))
+    assert not without.model.use_sweep_kernel
+    np.testing.assert_allclose(without.estimate(frames[0], frames[1:], 0.5, 6.0).depth, b.depth, rtol=1e-6)
+
+
+def test_exported_graph_never_holds_the_kernel() -> None:
+    model = ZipMVS(ZipMVSConfig())
+    model.use_sweep_kernel = True
+    assert DepthConfidenceNet(model).net.use_sweep_kernel is False
