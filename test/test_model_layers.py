@@ -5,7 +5,8 @@ import pytest
 import torch
 from torch.nn import functional as F
 
-from zipmvs_ros.model.layers import Conv3d, ConvTranspose3d
+from zipmvs_ros.model import layers
+from zipmvs_ros.model.layers import NATIVE_CONV3D_MIN_DEPTH, Conv3d, ConvTranspose3d
 
 
 @pytest.mark.parametrize("stride", [(1, 1, 1), (1, 2, 2), (2, 2, 2)])
@@ -15,6 +16,22 @@ def test_conv3d_matches_reference(stride: tuple[int, int, int]) -> None:
     x = torch.rand(2, 4, 7, 11, 13)
     expected = F.conv3d(x, conv.weight, conv.bias, stride, 1)
     assert torch.allclose(conv(x), expected, atol=1e-5)
+
+
+@pytest.mark.parametrize("depth, slice_loop", [(NATIVE_CONV3D_MIN_DEPTH - 1, True), (NATIVE_CONV3D_MIN_DEPTH, False)])
+def test_conv3d_inference_paths_match_reference(depth: int, slice_loop: bool, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Shallow volumes run the per-slice loop, deep ones torch's conv3d; both give torch's result."""
+    torch.manual_seed(0)
+    conv = Conv3d(4, 6, 3, stride=(2, 2, 2), padding=1)
+    x = torch.rand(1, 4, depth, 9, 10)
+    calls: list[int] = []
+    loop = layers._per_depth_slice
+    monkeypatch.setattr(layers, "_per_depth_slice", lambda *a: calls.append(1) or loop(*a))
+    with torch.inference_mode():
+        out = conv(x)
+        expected = F.conv3d(x, conv.weight, conv.bias, (2, 2, 2), 1)
+    assert bool(calls) == slice_loop
+    assert torch.allclose(out, expected, atol=1e-5)
 
 
 def test_conv_transpose3d_matches_reference() -> None:
