@@ -6,7 +6,7 @@ import torch
 from torch.nn import functional as F
 
 from zipmvs_ros.model import layers
-from zipmvs_ros.model.layers import NATIVE_CONV3D_MIN_DEPTH, Conv3d, ConvTranspose3d
+from zipmvs_ros.model.layers import Conv3d, ConvTranspose3d
 
 
 @pytest.mark.parametrize("stride", [(1, 1, 1), (1, 2, 2), (2, 2, 2)])
@@ -18,19 +18,22 @@ def test_conv3d_matches_reference(stride: tuple[int, int, int]) -> None:
     assert torch.allclose(conv(x), expected, atol=1e-5)
 
 
-@pytest.mark.parametrize("depth, slice_loop", [(NATIVE_CONV3D_MIN_DEPTH - 1, True), (NATIVE_CONV3D_MIN_DEPTH, False)])
-def test_conv3d_inference_paths_match_reference(depth: int, slice_loop: bool, monkeypatch: pytest.MonkeyPatch) -> None:
-    """Shallow volumes run the per-slice loop, deep ones torch's conv3d; both give torch's result."""
+@pytest.mark.parametrize("onednn", [True, False], ids=["onednn", "slice_loop"])
+@pytest.mark.parametrize("stride", [(1, 2, 2), (2, 2, 2)])
+def test_conv3d_inference_paths_match_reference(onednn: bool, stride: tuple[int, int, int], monkeypatch: pytest.MonkeyPatch) -> None:
+    """Inference runs oneDNN directly, or the per-slice loop where torch has no oneDNN."""
     torch.manual_seed(0)
-    conv = Conv3d(4, 6, 3, stride=(2, 2, 2), padding=1)
-    x = torch.rand(1, 4, depth, 9, 10)
+    conv = Conv3d(4, 6, 3, stride=stride, padding=1)
+    x = torch.rand(1, 4, 13, 9, 10)
     calls: list[int] = []
     loop = layers._per_depth_slice
     monkeypatch.setattr(layers, "_per_depth_slice", lambda *a: calls.append(1) or loop(*a))
+    if not onednn:
+        monkeypatch.setattr(torch.backends.mkldnn, "is_available", lambda: False)
     with torch.inference_mode():
         out = conv(x)
-        expected = F.conv3d(x, conv.weight, conv.bias, (2, 2, 2), 1)
-    assert bool(calls) == slice_loop
+        expected = F.conv3d(x, conv.weight, conv.bias, stride, 1)
+    assert bool(calls) != onednn
     assert torch.allclose(out, expected, atol=1e-5)
 
 

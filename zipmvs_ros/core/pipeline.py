@@ -25,7 +25,7 @@ from zipmvs_ros.model.bn_folding import fold_batchnorm
 from zipmvs_ros.model.checkpoint import load_model
 from zipmvs_ros.model.export import ExportSpec
 from zipmvs_ros.model.inference import DTYPES, predict
-from zipmvs_ros.model.sweep_kernel import load_sweep_kernel
+from zipmvs_ros.model.cpu_kernels import load_cpu_kernels
 from zipmvs_ros.model.zipmvs import ZipMVS
 
 LOG = logging.getLogger(__name__)
@@ -91,8 +91,9 @@ class DepthEstimator:
         onnx_path: onnxruntime only: a graph written by ``zipmvs-export`` (fixes the inference
             size and view count); None exports the network in memory per (size, views).
         threads: onnxruntime intra-op threads (0: torch's thread count).
-        sweep_kernel: torch backend on the CPU in fp32: run warp + group correlation as the fused
-            kernel (model/sweep_kernel.py; compiled on first use, eager where it can't be built).
+        cpu_kernels: torch backend on the CPU in fp32: run warp + group correlation and the GDS
+            GRU as fused kernels (model/cpu_kernels.py; compiled on first use, eager where they
+            can't be built).
     """
 
     def __init__(
@@ -109,7 +110,7 @@ class DepthEstimator:
         backend: str = "torch",
         onnx_path: str | Path | None = None,
         threads: int = 0,
-        sweep_kernel: bool = True,
+        cpu_kernels: bool = True,
     ) -> None:
         if backend not in BACKENDS:
             raise ConfigError(f"backend must be one of {BACKENDS}, got {backend!r}")
@@ -126,8 +127,8 @@ class DepthEstimator:
             raise ConfigError(f"inference size must be at least 16x16, got {inference_hw}")
         # Inference copy with BatchNorm folded into the convolutions (same result, less work).
         self.model = fold_batchnorm(model).to(self.device)
-        fused = sweep_kernel and backend == "torch" and self.device.type == "cpu" and dtype == "fp32"
-        self.model.use_sweep_kernel = fused and load_sweep_kernel() is not None
+        fused = cpu_kernels and backend == "torch" and self.device.type == "cpu" and dtype == "fp32"
+        self.model.use_cpu_kernels = fused and load_cpu_kernels() is not None
         self.dtype = dtype
         self.inference_hw = tuple(inference_hw) if inference_hw is not None else None
         self.max_dim = max_dim

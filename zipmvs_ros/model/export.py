@@ -101,7 +101,7 @@ class DepthConfidenceNet(nn.Module):
         net = copy.deepcopy(model).eval()
         # Same modules and weights; only the input check differs (see the module docstring).
         net.__class__ = _ShapeCheckedZipMVS
-        net.use_sweep_kernel = False  # the graph holds standard ops only (no custom CPU kernel)
+        net.use_cpu_kernels = False  # the graph holds standard ops only (no custom CPU kernels)
         self.net = net
 
     def forward(

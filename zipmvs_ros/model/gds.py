@@ -27,6 +27,8 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from zipmvs_ros.model.cpu_kernels import GRU_MAX_HIDDEN, CpuKernels, fused_gru
+
 
 def _to_normalised_inverse(depth: torch.Tensor, d_min: torch.Tensor, d_max: torch.Tensor) -> torch.Tensor:
     shape = (-1,) + (1,) * (depth.dim() - 1)
@@ -102,11 +104,13 @@ class DepthSpeculator(nn.Module):
         depth_up: torch.Tensor,
         d_min: torch.Tensor,
         d_max: torch.Tensor,
+        kernels: CpuKernels | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Args:
             feature: (B, C, H, W) reference feature at this level.
             depth_up: (B, 1, H, W) previous-level depth upsampled to this level.
             d_min, d_max: (B,).
+            kernels: fused CPU kernels (inference only: the GRU then runs as ``gds_gru``).
 
         Returns:
             speculative depth (B, 1, H, W), candidate depths (B, K, H, W), direction
@@ -137,6 +141,8 @@ class DepthSpeculator(nn.Module):
         w_h_zr = self.gate_h_zr.weight[:, :, 0, 0]
         w_h_c = self.gate_h_c.weight[:, :, 0, 0]
         hd = self.hidden
+        use_kernel = kernels is not None and not torch.is_grad_enabled() and hd <= GRU_MAX_HIDDEN
+        use_kernel = use_kernel and feature.device.type == "cpu" and feature.dtype == torch.float32
         outs = []
         # One direction at a time: memory holds a single hidden state, not K of them.
         for k in range(self.directions):
@@ -148,6 +154,11 @@ class DepthSpeculator(nn.Module):
             sampled = F.grid_sample(norm_depth, grid, mode="bilinear", padding_mode="border", align_corners=True)
             # (S, 1, N): step-major rows of sampled normalised inverse depth.
             sampled = sampled.view(b, self.samples, h * w).transpose(0, 1).reshape(self.samples, 1, n_pix)
+            if use_kernel:
+                hid = fused_gru(kernels, fx_init, fx_gates, w_init_d, w_gate_d, w_h_zr, w_h_c, sampled)
+                hid_map = hid.view(hd, b, h, w).transpose(0, 1)
+                outs.append(self.head(hid_map.contiguous(memory_format=layout)).contiguous())
+                continue
             hid = torch.tanh(torch.addcmul(fx_init, w_init_d, sampled[0]))
             for step in range(1, self.samples):
                 gates = torch.addcmul(fx_gates, w_gate_d, sampled[step])

@@ -85,20 +85,18 @@ def _fold_depth(x: torch.Tensor) -> torch.Tensor:
     return x.transpose(1, 2).reshape(b * d, c, h, w)
 
 
-# Inference input depth from which torch's CPU conv3d beats the per-slice loop at no memory cost:
-# the level-3 U-Net (48 hypotheses) ran in 64-68 ms instead of 96-103 ms at 64x80 / 64x92 with the
-# same peak; at 5 hypotheses (levels 2 and 1) torch's conv3d was 2.7-3.6x slower and its
-# workspace took the U-Net's peak from 61 MB to 419 MB (256x368).
-NATIVE_CONV3D_MIN_DEPTH = 12
-
-
 class Conv3d(nn.Conv3d):
-    """nn.Conv3d with CPU paths that compute a 3-tap depth kernel as 2D convolutions.
+    """nn.Conv3d with CPU paths for inference and training.
 
-    Without autograd and for shallow volumes (depth < NATIVE_CONV3D_MIN_DEPTH), one 2D conv per
-    output slice over the three input slices stacked on the channel axis: the temporary is 3/D
-    of the input (torch's CPU conv3d allocates a workspace several times such a volume: 61 MB
-    instead of 19 MB at 256x320, 3 views, which would break the memory model and cap). Under autograd, the single-output-channel
+    Inference on the CPU calls oneDNN's convolution directly (``aten.mkldnn_convolution``):
+    torch's conv3d dispatch picks its im2col fallback for some volume shapes, whose workspace
+    took the level-3 U-Net from 11 MB to 55 MB at 32x40 and from 24 MB to 123 MB at 48x60 (and
+    would break the memory model and cap); oneDNN direct kept the slice loop's peak everywhere
+    and ran the U-Nets 1.3-5x faster (level 1 at 256x368: 119 vs 151 ms; level 3 at 32x40:
+    10 vs 49 ms). Without oneDNN, one 2D conv per output slice over the three input slices
+    stacked on the channel axis (the temporary is 3/D of the input).
+
+    Under autograd, the single-output-channel
     probability head runs one conv of every input slice with the taps stacked on the output
     channels (torch's conv3d backward is slow with one output map) and a single-input-channel
     layer stacks the taps on the input channels (all slices folded into the batch, no per-slice
@@ -112,8 +110,10 @@ class Conv3d(nn.Conv3d):
         d_out = (x.shape[2] + 2 - 3) // sd + 1
         if torch.is_grad_enabled():
             return self._train_forward(x)
-        if x.shape[2] >= NATIVE_CONV3D_MIN_DEPTH:
-            return super().forward(x)
+        if torch.backends.mkldnn.is_available() and x.dtype == torch.float32:
+            return torch.ops.aten.mkldnn_convolution(
+                x.contiguous(), self.weight, self.bias, self.padding, self.stride, self.dilation, self.groups
+            )
         weight = torch.cat([self.weight[:, :, k] for k in range(3)], dim=1)  # (Cout, 3C, kh, kw)
         return _per_depth_slice(
             x, d_out, lambda o: (o * sd - 1, o * sd, o * sd + 1),

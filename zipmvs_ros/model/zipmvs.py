@@ -30,7 +30,7 @@ from zipmvs_ros.model.hypotheses import DifferentiableDepthRange, uniform_invers
 from zipmvs_ros.model.refine import DepthRefinement
 from zipmvs_ros.model.regression import hypothesis_confidence, regress_depth
 from zipmvs_ros.model.regularization import CostRegularization
-from zipmvs_ros.model.sweep_kernel import SUPPORTED, SweepKernel, fused_group_correlation, load_sweep_kernel
+from zipmvs_ros.model.cpu_kernels import SWEEP_SUPPORTED, CpuKernels, fused_group_correlation, load_cpu_kernels
 
 class SourceFeatures:
     """Source-view pyramid features per the config's ``source_features`` mode.
@@ -132,9 +132,10 @@ class ZipMVS(nn.Module):
                     cfg.gds_hidden,
                 )
         self.refine = DepthRefinement()
-        # Inference on the CPU may run warp + correlation as one fused kernel (sweep_kernel.py);
-        # set by DepthEstimator, used only where autograd is off. Training never sees it.
-        self.use_sweep_kernel = False
+        # Inference on the CPU may run the fused kernels of cpu_kernels.py (warp + correlation,
+        # the GDS GRU); set by DepthEstimator, used only where autograd is off. Training never
+        # sees them.
+        self.use_cpu_kernels = False
 
     # ------------------------------------------------------------------ helpers
     @staticmethod
@@ -170,6 +171,7 @@ class ZipMVS(nn.Module):
         Ks: torch.Tensor,
         src_T_ref: torch.Tensor,
         view_weights: list[torch.Tensor] | None,
+        kernels: CpuKernels | None = None,
     ) -> tuple[torch.Tensor, list[torch.Tensor]]:
         """Incremental weighted aggregation over source views (running sums: memory flat in N).
 
@@ -180,9 +182,10 @@ class ZipMVS(nn.Module):
         groups = cfg.groups[level - 1]
         b, d, h, w = hypotheses.shape
         K_l = level_intrinsics(Ks, level)
-        kernel = self._sweep_kernel(ref_feature, groups)
+        if kernels is not None and (ref_feature.shape[1], groups) not in SWEEP_SUPPORTED:
+            kernels = None
         # The fused kernel writes G channels per hypothesis, the eager warp C.
-        step = chunk_size(groups if kernel is not None else ref_feature.shape[1], (h, w), b, cfg.warp_chunk_mb)
+        step = chunk_size(groups if kernels is not None else ref_feature.shape[1], (h, w), b, cfg.warp_chunk_mb)
         weighted_sum: torch.Tensor | None = None
         weight_sum: torch.Tensor | None = None
         used_weights: list[torch.Tensor] = []
@@ -193,8 +196,8 @@ class ZipMVS(nn.Module):
             weight: torch.Tensor | None = None
             for start in range(0, d, step):
                 hyp = hypotheses[:, start : start + step]
-                if kernel is not None:
-                    corr = fused_group_correlation(kernel, ref_feature, src, geom.rays, geom.offset, hyp, groups, MIN_Z)
+                if kernels is not None:
+                    corr = fused_group_correlation(kernels, ref_feature, src, geom.rays, geom.offset, hyp, groups, MIN_Z)
                 else:
                     warped = warp_features(src, geom, hyp)
                     corr = group_correlation(ref_feature, warped, groups)
@@ -223,15 +226,13 @@ class ZipMVS(nn.Module):
         assert weighted_sum is not None and weight_sum is not None
         return weighted_sum / weight_sum.clamp_min(1e-6).unsqueeze(2), used_weights
 
-    def _sweep_kernel(self, ref_feature: torch.Tensor, groups: int) -> SweepKernel | None:
-        """The fused warp + correlation op when enabled and applicable here, else None."""
-        if not self.use_sweep_kernel or torch.is_grad_enabled():
+    def _cpu_kernels(self, images: torch.Tensor) -> CpuKernels | None:
+        """The fused CPU kernels when enabled and applicable to this forward, else None."""
+        if not self.use_cpu_kernels or torch.is_grad_enabled():
             return None
-        if ref_feature.device.type != "cpu" or ref_feature.dtype != torch.float32:
+        if images.device.type != "cpu" or images.dtype != torch.float32:
             return None
-        if (ref_feature.shape[1], groups) not in SUPPORTED:
-            return None
-        return load_sweep_kernel()
+        return load_cpu_kernels()
 
     def _regress(self, level: int, cost: torch.Tensor, hypotheses: torch.Tensor) -> tuple[torch.Tensor, ...]:
         logits = self.regularizers[str(level)](cost)
@@ -262,6 +263,7 @@ class ZipMVS(nn.Module):
         src_T_ref = (torch.linalg.inv(poses[:, 1:]) @ poses[:, :1]).float()  # (B, V-1, 4, 4)
         Ks = intrinsics.float()
 
+        kernels = self._cpu_kernels(images)
         ref_feats = self.fpn(images[:, 0])
         src_features = SourceFeatures(self.fpn, images, cfg.source_features)
         levels: dict[int, LevelOutput] = {}
@@ -269,7 +271,7 @@ class ZipMVS(nn.Module):
         # Level 3: uniform inverse-depth sweep; view weights computed here and reused below.
         f3 = ref_feats[3]
         hyp = uniform_inverse_hypotheses(d_min, d_max, cfg.coarse_hypotheses, tuple(f3.shape[2:]))
-        cost, weights = self._aggregate(3, f3, hyp, src_features, Ks, src_T_ref, None)
+        cost, weights = self._aggregate(3, f3, hyp, src_features, Ks, src_T_ref, None, kernels)
         src_features.release(3)
         depth, conf, prob = self._regress(3, cost, hyp)
         del cost
@@ -283,10 +285,10 @@ class ZipMVS(nn.Module):
             hyp, coeff = self.ddr[str(level)](depth_up, conf_up, d_min, d_max)
             spec = candidates = direction_prob = None
             if cfg.use_gds:
-                spec, candidates, direction_prob = self.gds[str(level)](feat, depth_up, d_min, d_max)
+                spec, candidates, direction_prob = self.gds[str(level)](feat, depth_up, d_min, d_max, kernels)
                 hyp = torch.cat([hyp, spec], dim=1)
             hyp = hyp.sort(dim=1).values
-            cost, _ = self._aggregate(level, feat, hyp, src_features, Ks, src_T_ref, weights)
+            cost, _ = self._aggregate(level, feat, hyp, src_features, Ks, src_T_ref, weights, kernels)
             src_features.release(level)
             depth, conf, prob = self._regress(level, cost, hyp)
             del cost

@@ -117,7 +117,7 @@ at::Tensor warp_group_correlation(const at::Tensor& ref_hwc, const at::Tensor& s
 
 }  // namespace
 
-TORCH_LIBRARY(zipmvs, m) {
+TORCH_LIBRARY_FRAGMENT(zipmvs, m) {
   m.def(
       "warp_group_correlation(Tensor ref_hwc, Tensor src_hwc, Tensor rays, Tensor offset, "
       "Tensor depth, int groups, float min_z) -> Tensor");

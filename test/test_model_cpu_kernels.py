@@ -1,4 +1,4 @@
-"""The fused plane-sweep kernel against the eager warp + group correlation, and where it is used."""
+"""The fused CPU kernels (sweep, GDS GRU) against the eager ops, and where they are used."""
 from __future__ import annotations
 
 import logging
@@ -9,7 +9,7 @@ import torch
 
 from zipmvs_ros.core.frame import Frame
 from zipmvs_ros.core.pipeline import DepthEstimator
-from zipmvs_ros.model import sweep_kernel as sk
+from zipmvs_ros.model import cpu_kernels as ck
 from zipmvs_ros.model.config import ZipMVSConfig
 from zipmvs_ros.model.cost_volume import MIN_Z, group_correlation, make_geometry, warp_features
 from zipmvs_ros.model.export import DepthConfidenceNet
@@ -18,11 +18,11 @@ from zipmvs_ros.model.zipmvs import ZipMVS
 
 
 @pytest.fixture(scope="module")
-def kernel() -> sk.SweepKernel:
-    op = sk.load_sweep_kernel()
-    if op is None:
-        pytest.fail("the fused sweep kernel did not build (gcc and ninja are installed by make test)")
-    return op
+def kernels() -> ck.CpuKernels:
+    ops = ck.load_cpu_kernels()
+    if ops is None:
+        pytest.fail("the fused CPU kernels did not build (gcc and ninja are installed by make test)")
+    return ops
 
 
 def _geometry(b: int, h: int, w: int, hs: int, ws: int, seed: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -41,7 +41,7 @@ def _geometry(b: int, h: int, w: int, hs: int, ws: int, seed: int) -> tuple[torc
 
 
 @pytest.mark.parametrize("c, groups, d", [(64, 8, 12), (32, 8, 5), (16, 8, 5), (16, 4, 3), (8, 8, 2)])
-def test_kernel_equals_eager_warp_and_correlation(kernel: sk.SweepKernel, c: int, groups: int, d: int) -> None:
+def test_kernel_equals_eager_warp_and_correlation(kernels: ck.CpuKernels, c: int, groups: int, d: int) -> None:
     b, h, w, hs, ws = 2, 12, 17, 14, 15
     g = torch.Generator().manual_seed(c * 10 + groups)
     ref = torch.randn(b, c, h, w, generator=g)
@@ -51,7 +51,7 @@ def test_kernel_equals_eager_warp_and_correlation(kernel: sk.SweepKernel, c: int
     depth = 0.5 + 6.0 * torch.rand(b, d, h, w, generator=g)
     with torch.inference_mode():
         expected = group_correlation(ref, warp_features(src, geom, depth), groups)
-        got = sk.fused_group_correlation(kernel, ref, src, geom.rays, geom.offset, depth, groups, MIN_Z)
+        got = ck.fused_group_correlation(kernels, ref, src, geom.rays, geom.offset, depth, groups, MIN_Z)
     assert got.shape == (b, groups, d, h, w)
     # The geometry covers all three cases the kernel distinguishes.
     z = (geom.rays.unsqueeze(2) * depth.reshape(b, 1, d, h * w) + geom.offset.unsqueeze(3))[:, 2]
@@ -60,7 +60,7 @@ def test_kernel_equals_eager_warp_and_correlation(kernel: sk.SweepKernel, c: int
     torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-5)
 
 
-def test_kernel_accepts_channels_last_inputs(kernel: sk.SweepKernel) -> None:
+def test_kernel_accepts_channels_last_inputs(kernels: ck.CpuKernels) -> None:
     b, c, h, w = 1, 32, 10, 13
     g = torch.Generator().manual_seed(3)
     ref = torch.randn(b, c, h, w, generator=g).contiguous(memory_format=torch.channels_last)
@@ -70,8 +70,46 @@ def test_kernel_accepts_channels_last_inputs(kernel: sk.SweepKernel) -> None:
     depth = 2.0 + torch.rand(b, 5, h, w, generator=g)
     with torch.inference_mode():
         expected = group_correlation(ref, warp_features(src, geom, depth), 8)
-        got = sk.fused_group_correlation(kernel, ref, src, geom.rays, geom.offset, depth, 8, MIN_Z)
+        got = ck.fused_group_correlation(kernels, ref, src, geom.rays, geom.offset, depth, 8, MIN_Z)
     torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("hidden, samples", [(8, 4), (5, 3), (16, 2)])
+def test_gru_kernel_equals_eager_loop(kernels: ck.CpuKernels, hidden: int, samples: int) -> None:
+    """Pixel counts that are not a multiple of the kernel's block, large pre-activations (the
+    exp clamp) and every hidden size up to the config's."""
+    g = torch.Generator().manual_seed(hidden)
+    n = 1000 + hidden
+    fx_init = 3.0 * torch.randn(hidden, n, generator=g)
+    fx_gates = 3.0 * torch.randn(3 * hidden, n, generator=g)
+    fx_gates[:, :7] *= 40.0
+    w_init_d, w_gate_d = torch.randn(hidden, 1, generator=g), torch.randn(3 * hidden, 1, generator=g)
+    w_zr, w_c = torch.randn(2 * hidden, hidden, generator=g), torch.randn(hidden, hidden, generator=g)
+    sampled = torch.rand(samples, 1, n, generator=g)
+    hid = torch.tanh(torch.addcmul(fx_init, w_init_d, sampled[0]))
+    for step in range(1, samples):
+        gates = torch.addcmul(fx_gates, w_gate_d, sampled[step])
+        zr = torch.sigmoid(torch.addmm(gates[: 2 * hidden], w_zr, hid))
+        cand = torch.tanh(torch.addmm(gates[2 * hidden :], w_c, zr[hidden:] * hid))
+        hid = torch.lerp(hid, cand, zr[:hidden])
+    got = ck.fused_gru(kernels, fx_init, fx_gates, w_init_d, w_gate_d, w_zr, w_c, sampled)
+    torch.testing.assert_close(got, hid, rtol=0, atol=2e-6)
+
+
+def test_speculator_with_kernel_gives_the_eager_speculation(kernels: ck.CpuKernels) -> None:
+    torch.manual_seed(0)
+    model = ZipMVS(ZipMVSConfig()).eval()
+    gds = model.gds["1"]
+    torch.nn.init.normal_(gds.offset_conv.weight, std=0.3)
+    g = torch.Generator().manual_seed(1)
+    feature = torch.randn(2, 16, 30, 41, generator=g)
+    depth = 1.0 + 3.0 * torch.rand(2, 1, 30, 41, generator=g)
+    lo, hi = torch.tensor([0.5, 0.8]), torch.tensor([5.0, 6.0])
+    with torch.inference_mode():
+        eager = gds(feature, depth, lo, hi)
+        fused = gds(feature, depth, lo, hi, kernels)
+    for a, b in zip(fused, eager):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
 
 
 def _inputs(v: int = 3, h: int = 64, w: int = 80) -> tuple[torch.Tensor, ...]:
@@ -84,11 +122,11 @@ def _inputs(v: int = 3, h: int = 64, w: int = 80) -> tuple[torch.Tensor, ...]:
     return images, K, poses, torch.tensor([0.5]), torch.tensor([6.0])
 
 
-def test_network_with_kernel_gives_the_eager_depth(kernel: sk.SweepKernel) -> None:
+def test_network_with_kernel_gives_the_eager_depth(kernels: ck.CpuKernels) -> None:
     torch.manual_seed(0)
     model = ZipMVS(ZipMVSConfig()).eval()
     eager = predict(model, *_inputs())
-    model.use_sweep_kernel = True
+    model.use_cpu_kernels = True
     fused = predict(model, *_inputs())
     torch.testing.assert_close(fused.depth, eager.depth, rtol=1e-4, atol=1e-5)
     torch.testing.assert_close(fused.confidence, eager.confidence, rtol=1e-4, atol=1e-4)
@@ -98,34 +136,47 @@ def test_kernel_is_not_used_under_autograd(monkeypatch: pytest.MonkeyPatch) -> N
     """Training keeps the eager path (the kernel has no backward), even with the switch on."""
     torch.manual_seed(0)
     model = ZipMVS(ZipMVSConfig())
-    model.use_sweep_kernel = True
+    model.use_cpu_kernels = True
 
     def refuse() -> None:
         raise AssertionError("the kernel was requested under autograd")
 
-    monkeypatch.setattr("zipmvs_ros.model.zipmvs.load_sweep_kernel", refuse)
+    monkeypatch.setattr("zipmvs_ros.model.zipmvs.load_cpu_kernels", refuse)
     out = model(*_inputs(h=32, w=48))
     out.depth.mean().backward()
     assert model.fpn.parameters().__next__().grad is not None
 
 
-def test_unsupported_channel_counts_fall_back_to_eager() -> None:
+def test_kernels_only_for_float32_cpu_inference() -> None:
     model = ZipMVS(ZipMVSConfig())
-    model.use_sweep_kernel = True
+    images = torch.zeros(1, 2, 3, 8, 8)
     with torch.inference_mode():
-        assert model._sweep_kernel(torch.zeros(1, 24, 4, 4), 8) is None
-        assert model._sweep_kernel(torch.zeros(1, 16, 4, 4, dtype=torch.float64), 8) is None
+        assert model._cpu_kernels(images) is None  # switched off
+        model.use_cpu_kernels = True
+        assert model._cpu_kernels(images) is not None
+        assert model._cpu_kernels(images.double()) is None
+    assert model._cpu_kernels(images) is None  # autograd on
+
+
+def test_unsupported_channel_counts_use_the_eager_sweep(kernels: ck.CpuKernels) -> None:
+    """A config whose (channels, groups) the kernel is not compiled for still runs (eager sweep)."""
+    torch.manual_seed(0)
+    model = ZipMVS(ZipMVSConfig(feature_channels=(12, 24, 48), groups=(4, 4, 4))).eval()
+    assert (48, 4) not in ck.SWEEP_SUPPORTED
+    eager = predict(model, *_inputs(h=32, w=48))
+    model.use_cpu_kernels = True
+    torch.testing.assert_close(predict(model, *_inputs(h=32, w=48)).depth, eager.depth, rtol=1e-4, atol=1e-5)
 
 
 def test_build_failure_is_a_warning_and_none(monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture) -> None:
     from torch.utils import cpp_extension
 
     def broken(*args: object, **kwargs: object) -> None:
-        raise RuntimeError("Error building extension 'zipmvs_sweep_kernel'")
+        raise RuntimeError("Error building extension 'zipmvs_cpu_kernels'")
 
     monkeypatch.setattr(cpp_extension, "load", broken)
     with caplog.at_level(logging.WARNING):
-        assert sk.load_sweep_kernel.__wrapped__() is None
+        assert ck.load_cpu_kernels.__wrapped__() is None
     assert "eager" in caplog.text
 
 
@@ -134,9 +185,9 @@ def test_ninja_of_this_environment_is_put_on_path(monkeypatch: pytest.MonkeyPatc
     import sys
     from pathlib import Path
 
-    monkeypatch.setattr(sk.shutil, "which", lambda name: None)
+    monkeypatch.setattr(ck.shutil, "which", lambda name: None)
     monkeypatch.setenv("PATH", "/nowhere")
-    with sk._ninja_on_path():
+    with ck._ninja_on_path():
         assert os.environ["PATH"].split(os.pathsep)[0] == str(Path(sys.executable).parent)
     assert os.environ["PATH"] == "/nowhere"
 
@@ -149,24 +200,24 @@ def _frames() -> list[Frame]:
     ]
 
 
-def test_depth_estimator_uses_the_kernel_on_cpu_and_can_do_without(kernel: sk.SweepKernel, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_depth_estimator_uses_the_kernels_on_cpu_and_can_do_without(kernels: ck.CpuKernels, monkeypatch: pytest.MonkeyPatch) -> None:
     torch.manual_seed(0)
     model = ZipMVS(ZipMVSConfig()).eval()
     fused = DepthEstimator(model, inference_hw=(48, 64))
-    eager = DepthEstimator(model, inference_hw=(48, 64), sweep_kernel=False)
-    assert fused.model.use_sweep_kernel and not eager.model.use_sweep_kernel
+    eager = DepthEstimator(model, inference_hw=(48, 64), cpu_kernels=False)
+    assert fused.model.use_cpu_kernels and not eager.model.use_cpu_kernels
     frames = _frames()
     a = fused.estimate(frames[0], frames[1:], 0.5, 6.0)
     b = eager.estimate(frames[0], frames[1:], 0.5, 6.0)
     np.testing.assert_allclose(a.depth, b.depth, rtol=1e-4)
     # No compiler on the robot: the estimator runs the eager path.
-    monkeypatch.setattr("zipmvs_ros.core.pipeline.load_sweep_kernel", lambda: None)
+    monkeypatch.setattr("zipmvs_ros.core.pipeline.load_cpu_kernels", lambda: None)
     without = DepthEstimator(model, inference_hw=(48, 64))
-    assert not without.model.use_sweep_kernel
+    assert not without.model.use_cpu_kernels
     np.testing.assert_allclose(without.estimate(frames[0], frames[1:], 0.5, 6.0).depth, b.depth, rtol=1e-6)
 
 
 def test_exported_graph_never_holds_the_kernel() -> None:
     model = ZipMVS(ZipMVSConfig())
-    model.use_sweep_kernel = True
-    assert DepthConfidenceNet(model).net.use_sweep_kernel is False
+    model.use_cpu_kernels = True
+    assert DepthConfidenceNet(model).net.use_cpu_kernels is False

@@ -1,0 +1,158 @@
+"""Fused CPU kernels for inference (``csrc/``): compiled on first use, eager fallback.
+
+- ``warp_group_correlation`` (csrc/warp_correlation.cpp): the plane-sweep warp and the group-wise
+  correlation in one pass. V^g(p, j) for every reference pixel, hypothesis and group comes
+  straight from the channels-last source feature, without materialising the (C, D, H, W) warped
+  volume that ``warp_features`` + ``group_correlation`` build (same sample positions, same
+  bilinear weights, same zero padding; results agree to float rounding).
+- ``gds_gru`` (csrc/gds_gru.cpp): the GDS convolutional GRU over one direction's samples, block
+  by block in cache instead of ~20 passes over (rows, pixels) matrices (exp by a polynomial with
+  ~2e-7 relative error instead of torch's; the test bounds the effect on the speculative depth).
+
+Neither has a backward: training keeps the eager path, and the network uses the kernels only
+where autograd is off (``ZipMVS.use_cpu_kernels``, set by ``DepthEstimator``).
+
+They are compiled together on first use with torch's C++ extension builder (gcc and ninja; about
+10-30 s once, then reused from ``TORCH_EXTENSIONS_DIR``, default ``~/.cache/torch_extensions``).
+Where they cannot be built (no compiler on the robot, a read-only home) ``load_cpu_kernels``
+returns None with one warning and the eager path runs instead.
+"""
+from __future__ import annotations
+
+import contextlib
+import functools
+import logging
+import os
+import shutil
+import subprocess
+import sys
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+LOGGER = logging.getLogger(__name__)
+
+SOURCES = tuple(Path(__file__).with_name("csrc") / name for name in ("warp_correlation.cpp", "gds_gru.cpp"))
+LIBRARY_NAME = "zipmvs_cpu_kernels"
+# Portable flags: the build cache may be shared between machines (a container image), so no
+# -march=native (the GRU kernel carries its own AVX-512 / AVX2 clones, picked at load time).
+# fp contraction off: the sweep does the same float operations as the eager path.
+CFLAGS = ("-O3", "-ffp-contract=off")
+
+Op = Callable[..., torch.Tensor]
+# (channels, groups) the sweep kernel is compiled for (the default config uses (16|32|64, 8)).
+SWEEP_SUPPORTED = frozenset((c, g) for c in (8, 16, 32, 64) for g in (4, 8))
+GRU_MAX_HIDDEN = 32
+
+
+@dataclass(frozen=True)
+class CpuKernels:
+    """The compiled ops (signatures in csrc/ and in the wrappers below)."""
+
+    warp_group_correlation: Op
+    gds_gru: Op
+
+
+@contextlib.contextmanager
+def _ninja_on_path() -> Iterator[None]:
+    """Put the ninja of this Python's environment (PyPI ``ninja``) on PATH while building."""
+    if shutil.which("ninja") is not None:
+        yield
+        return
+    old = os.environ.get("PATH", "")
+    os.environ["PATH"] = os.pathsep.join([str(Path(sys.executable).parent), old])
+    try:
+        yield
+    finally:
+        os.environ["PATH"] = old
+
+
+@functools.lru_cache(maxsize=1)
+def load_cpu_kernels() -> CpuKernels | None:
+    """Build (or reuse the cached build of) the kernels; None, with a warning, if they can't be built."""
+    try:
+        from torch.utils import cpp_extension
+
+        with _ninja_on_path():
+            cpp_extension.load(
+                name=LIBRARY_NAME,
+                sources=[str(p) for p in SOURCES],
+                extra_cflags=list(CFLAGS),
+                is_python_module=False,
+                verbose=False,
+            )
+        return CpuKernels(torch.ops.zipmvs.warp_group_correlation, torch.ops.zipmvs.gds_gru)
+    except (ImportError, OSError, RuntimeError, subprocess.CalledProcessError) as exc:
+        LOGGER.warning("fused CPU kernels not available (%s); using the eager ops", exc)
+        return None
+
+
+def fused_group_correlation(
+    kernels: CpuKernels,
+    ref_feature: torch.Tensor,
+    src_feature: torch.Tensor,
+    rays: torch.Tensor,
+    offset: torch.Tensor,
+    depth: torch.Tensor,
+    groups: int,
+    min_z: float,
+) -> torch.Tensor:
+    """Group correlation of the reference with the source warped under ``depth``, via the kernel.
+
+    Args:
+        kernels: from ``load_cpu_kernels``.
+        ref_feature: (B, C, H, W); src_feature: (B, C, Hs, Ws).
+        rays: (B, 3, H*W) and offset (B, 3, 1): the ``WarpGeometry`` terms.
+        depth: (B, D, H, W) hypotheses.
+
+    Returns:
+        (B, G, D, H, W), as ``group_correlation(ref, warp_features(src, geometry, depth), groups)``.
+    """
+    b, c, h, w = ref_feature.shape
+    d = depth.shape[1]
+    ref_hwc = ref_feature.float().permute(0, 2, 3, 1).reshape(b, h * w, c)
+    src_hwc = src_feature.float().permute(0, 2, 3, 1)
+    out = kernels.warp_group_correlation(
+        ref_hwc.contiguous(),
+        src_hwc.contiguous(),
+        rays.float().contiguous(),
+        offset.float().reshape(b, 3).contiguous(),
+        depth.float().reshape(b, d, h * w).contiguous(),
+        groups,
+        min_z,
+    )
+    return out.view(b, groups, d, h, w)
+
+
+def fused_gru(
+    kernels: CpuKernels,
+    fx_init: torch.Tensor,
+    fx_gates: torch.Tensor,
+    w_init_d: torch.Tensor,
+    w_gate_d: torch.Tensor,
+    w_h_zr: torch.Tensor,
+    w_h_c: torch.Tensor,
+    sampled: torch.Tensor,
+) -> torch.Tensor:
+    """The GDS GRU's last hidden state, as the eager loop in ``DepthSpeculator.forward``.
+
+    Args:
+        fx_init (hd, N), fx_gates (3hd, N): feature parts of the initial state and of the gates.
+        w_init_d (hd, 1), w_gate_d (3hd, 1): weights of the sampled depth in them.
+        w_h_zr (2hd, hd), w_h_c (hd, hd): hidden-state weights of the gates and the candidate.
+        sampled: (S, 1, N) or (S, N) normalised inverse depth samples, outermost first.
+
+    Returns:
+        (hd, N).
+    """
+    return kernels.gds_gru(
+        fx_init.contiguous(),
+        fx_gates.contiguous(),
+        w_init_d.reshape(-1).contiguous(),
+        w_gate_d.reshape(-1).contiguous(),
+        w_h_zr.contiguous(),
+        w_h_c.contiguous(),
+        sampled.reshape(sampled.shape[0], -1).contiguous(),
+    )
