@@ -69,6 +69,17 @@ inline void tanh_block(float* x, int n) {
   for (int i = 0; i < n; ++i) x[i] = 1.0f - 2.0f / (x[i] + 1.0f);
 }
 
+// a = (g + w * s) + W_row . state, for one gate row over a block of pixels.
+inline void preactivation(float* a, const float* g, float w, const float* s, const float* w_row,
+                          const float (*state)[kBlock], int64_t hd, int nb) {
+  for (int p = 0; p < nb; ++p) a[p] = 0.0f;
+  for (int64_t j = 0; j < hd; ++j) {
+    const float wj = w_row[j];
+    for (int p = 0; p < nb; ++p) a[p] += wj * state[j][p];
+  }
+  for (int p = 0; p < nb; ++p) a[p] = (g[p] + w * s[p]) + a[p];
+}
+
 ZIPMVS_CLONES
 void gru_range(const float* fx_init, const float* fx_gates, const float* w_init_d, const float* w_gate_d,
                const float* w_zr, const float* w_c, const float* sampled, float* out, int64_t hd,
@@ -89,31 +100,15 @@ void gru_range(const float* fx_init, const float* fx_gates, const float* w_init_
     for (int64_t t = 1; t < steps; ++t) {
       const float* st = sampled + t * n_pix + p0;
       for (int64_t i = 0; i < 2 * hd; ++i) {
-        const float* g = fx_gates + i * n_pix + p0;
-        const float w = w_gate_d[i];
-        float* a = zr[i];
-        for (int p = 0; p < nb; ++p) a[p] = 0.0f;
-        for (int64_t j = 0; j < hd; ++j) {
-          const float wij = w_zr[i * hd + j];
-          for (int p = 0; p < nb; ++p) a[p] += wij * h[j][p];
-        }
-        for (int p = 0; p < nb; ++p) a[p] = (g[p] + w * st[p]) + a[p];
-        sigmoid_block(a, nb);
+        preactivation(zr[i], fx_gates + i * n_pix + p0, w_gate_d[i], st, w_zr + i * hd, h, hd, nb);
+        sigmoid_block(zr[i], nb);
       }
       for (int64_t i = 0; i < hd; ++i) {
         for (int p = 0; p < nb; ++p) rh[i][p] = zr[hd + i][p] * h[i][p];
       }
       for (int64_t i = 0; i < hd; ++i) {
-        const float* g = fx_gates + (2 * hd + i) * n_pix + p0;
-        const float w = w_gate_d[2 * hd + i];
-        float* a = c[i];
-        for (int p = 0; p < nb; ++p) a[p] = 0.0f;
-        for (int64_t j = 0; j < hd; ++j) {
-          const float wij = w_c[i * hd + j];
-          for (int p = 0; p < nb; ++p) a[p] += wij * rh[j][p];
-        }
-        for (int p = 0; p < nb; ++p) a[p] = (g[p] + w * st[p]) + a[p];
-        tanh_block(a, nb);
+        preactivation(c[i], fx_gates + (2 * hd + i) * n_pix + p0, w_gate_d[2 * hd + i], st, w_c + i * hd, rh, hd, nb);
+        tanh_block(c[i], nb);
       }
       for (int64_t i = 0; i < hd; ++i) {
         for (int p = 0; p < nb; ++p) h[i][p] = h[i][p] + zr[i][p] * (c[i][p] - h[i][p]);
