@@ -42,7 +42,7 @@ def _geometry(b: int, h: int, w: int, hs: int, ws: int, seed: int) -> tuple[torc
 
 @pytest.mark.parametrize("c, groups, d", [(64, 8, 12), (32, 8, 5), (16, 8, 5), (16, 4, 3), (8, 8, 2)])
 def test_kernel_equals_eager_warp_and_correlation(kernels: ck.CpuKernels, c: int, groups: int, d: int) -> None:
-    b, h, w, hs, ws = 2, 12, 17, 14, 15
+    b, h, w, hs, ws = 2, 12, 37, 14, 15  # 444 pixels: not a multiple of the kernel's pixel block
     g = torch.Generator().manual_seed(c * 10 + groups)
     ref = torch.randn(b, c, h, w, generator=g)
     src = torch.randn(b, c, hs, ws, generator=g)
@@ -58,6 +58,9 @@ def test_kernel_equals_eager_warp_and_correlation(kernels: ck.CpuKernels, c: int
     assert bool((z <= MIN_Z).any()) and bool((z > MIN_Z).any())
     assert bool((expected == 0).any()) and bool((expected != 0).float().mean() > 0.3)
     torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-5)
+    with torch.inference_mode():
+        mean = ck.fused_group_correlation(kernels, ref, src, geom.rays, geom.offset, depth, groups, MIN_Z, True)
+    torch.testing.assert_close(mean, expected.mean(dim=1, keepdim=True), rtol=1e-5, atol=1e-5)
 
 
 def test_kernel_accepts_channels_last_inputs(kernels: ck.CpuKernels) -> None:
@@ -221,3 +224,11 @@ def test_exported_graph_never_holds_the_kernel() -> None:
     model = ZipMVS(ZipMVSConfig())
     model.use_cpu_kernels = True
     assert DepthConfidenceNet(model).net.use_cpu_kernels is False
+
+
+def test_library_name_follows_sources_and_flags(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Another version of the kernels (sources or flags) builds under another name."""
+    name = ck.library_name()
+    assert name.startswith(ck.LIBRARY_NAME + "_") and name == ck.library_name()
+    monkeypatch.setattr(ck, "CFLAGS", ck.CFLAGS + ("-g",))
+    assert ck.library_name() != name

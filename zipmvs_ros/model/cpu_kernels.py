@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import hashlib
 import logging
 import os
 import shutil
@@ -69,6 +70,16 @@ def _ninja_on_path() -> Iterator[None]:
         os.environ["PATH"] = old
 
 
+def library_name() -> str:
+    """Build name with a digest of the sources and flags: two package versions on one machine
+    (or a process still running the old one) never share or rebuild each other's library."""
+    digest = hashlib.sha256()
+    for path in SOURCES:
+        digest.update(path.read_bytes())
+    digest.update(" ".join(CFLAGS).encode())
+    return f"{LIBRARY_NAME}_{digest.hexdigest()[:12]}"
+
+
 @functools.lru_cache(maxsize=1)
 def load_cpu_kernels() -> CpuKernels | None:
     """Build (or reuse the cached build of) the kernels; None, with a warning, if they can't be built."""
@@ -77,7 +88,7 @@ def load_cpu_kernels() -> CpuKernels | None:
 
         with _ninja_on_path():
             cpp_extension.load(
-                name=LIBRARY_NAME,
+                name=library_name(),
                 sources=[str(p) for p in SOURCES],
                 extra_cflags=list(CFLAGS),
                 is_python_module=False,
@@ -98,6 +109,7 @@ def fused_group_correlation(
     depth: torch.Tensor,
     groups: int,
     min_z: float,
+    reduce_groups: bool = False,
 ) -> torch.Tensor:
     """Group correlation of the reference with the source warped under ``depth``, via the kernel.
 
@@ -108,7 +120,8 @@ def fused_group_correlation(
         depth: (B, D, H, W) hypotheses.
 
     Returns:
-        (B, G, D, H, W), as ``group_correlation(ref, warp_features(src, geometry, depth), groups)``.
+        (B, G, D, H, W), as ``group_correlation(ref, warp_features(src, geometry, depth), groups)``;
+        with ``reduce_groups`` its mean over the groups, (B, 1, D, H, W).
     """
     b, c, h, w = ref_feature.shape
     d = depth.shape[1]
@@ -122,8 +135,9 @@ def fused_group_correlation(
         depth.float().reshape(b, d, h * w).contiguous(),
         groups,
         min_z,
+        reduce_groups,
     )
-    return out.view(b, groups, d, h, w)
+    return out.view(b, 1 if reduce_groups else groups, d, h, w)
 
 
 def fused_gru(

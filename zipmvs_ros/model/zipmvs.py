@@ -184,6 +184,8 @@ class ZipMVS(nn.Module):
         K_l = level_intrinsics(Ks, level)
         if kernels is not None and (ref_feature.shape[1], groups) not in SWEEP_SUPPORTED:
             kernels = None
+        # Where only the group mean is needed (view weights given), the kernel averages the groups.
+        reduce_in_kernel = kernels is not None and view_weights is not None and cfg.group_reduction == "mean"
         # The fused kernel writes G channels per hypothesis, the eager warp C.
         step = chunk_size(groups if kernels is not None else ref_feature.shape[1], (h, w), b, cfg.warp_chunk_mb)
         weighted_sum: torch.Tensor | None = None
@@ -197,7 +199,9 @@ class ZipMVS(nn.Module):
             for start in range(0, d, step):
                 hyp = hypotheses[:, start : start + step]
                 if kernels is not None:
-                    corr = fused_group_correlation(kernels, ref_feature, src, geom.rays, geom.offset, hyp, groups, MIN_Z)
+                    corr = fused_group_correlation(
+                        kernels, ref_feature, src, geom.rays, geom.offset, hyp, groups, MIN_Z, reduce_in_kernel
+                    )
                 else:
                     warped = warp_features(src, geom, hyp)
                     corr = group_correlation(ref_feature, warped, groups)
@@ -205,7 +209,9 @@ class ZipMVS(nn.Module):
                 if view_weights is None:
                     wpart = self.view_weights(corr)
                     weight = wpart if weight is None else torch.maximum(weight, wpart)
-                parts.append(corr.mean(dim=1, keepdim=True) if cfg.group_reduction == "mean" else corr)
+                if cfg.group_reduction == "mean" and not reduce_in_kernel:
+                    corr = corr.mean(dim=1, keepdim=True)
+                parts.append(corr)
                 del corr
             volume = parts[0] if len(parts) == 1 else torch.cat(parts, dim=2)
             del parts
