@@ -39,8 +39,10 @@ SOURCES = tuple(Path(__file__).with_name("csrc") / name for name in ("warp_corre
 LIBRARY_NAME = "zipmvs_cpu_kernels"
 # Portable flags: the build cache may be shared between machines (a container image), so no
 # -march=native (the GRU kernel carries its own AVX-512 / AVX2 clones, picked at load time).
-# fp contraction off: the sweep does the same float operations as the eager path.
-CFLAGS = ("-O3", "-ffp-contract=off")
+# fp contraction off: the sweep does the same float operations as the eager path. -fopenmp: ATen's
+# parallel_for is an inline OpenMP loop, serial when the extension is compiled without it (its
+# GOMP symbols resolve to the OpenMP runtime torch has already loaded).
+CFLAGS = ("-O3", "-ffp-contract=off", "-fopenmp")
 
 Op = Callable[..., torch.Tensor]
 # (channels, groups) the sweep kernel is compiled for (the default config uses (16|32|64, 8)).

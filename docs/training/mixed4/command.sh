@@ -5,6 +5,8 @@
 # Resumable: re-running resumes runs/mixed4/checkpoint.pt. Session 3 stopped it at step 750
 # (validation at step 500: score 0.410, below the 0.431 the shipped soup scored in the session-3
 # scan on the same validation sets, so best.pt here is not shipped).
+# Session 4 resumed it at step 1000 and, at step 3000 (before the schedule's first decay), cut it
+# from 10,000 to 8,000 steps so its learning-rate schedule completes within that session.
 cd "$(dirname "$0")/../../.."
 export OMP_WAIT_POLICY=PASSIVE
 mkdir -p runs/mixed4
@@ -17,7 +19,7 @@ if [ ! -f runs/mixed4/checkpoint.pt ]; then
   done
 fi
 exec nice -n 5 .venv/bin/zipmvs-train --run-dir runs/mixed4 --init runs/mixed4/init.pt --processes 2 \
-  --steps 10000 --lr 3e-4 --batch-size 4 --size 384x512 --crop 128x160 --scale-range 0.7 1.0 \
+  --steps 8000 --lr 3e-4 --batch-size 4 --size 384x512 --crop 128x160 --scale-range 0.7 1.0 \
   --train-scenes 800 --val-scenes 12 --val-size 256x320 --cache-dir runs/mixed/cache \
   --middlebury ../shared/data/middlebury_eval3_q --sevenscenes ../shared/data/sevenscenes_seq --sevenscenes-val 8 \
   --mix synthetic=0.5,middlebury=0.25,sevenscenes=0.25 --bn-recalibrate 40 --validate-every 500 --checkpoint-every 50 \

@@ -12,6 +12,7 @@
 #include <ATen/Parallel.h>
 
 #include <cmath>
+#include <cstdint>
 #include <cstring>
 #include <vector>
 
@@ -19,8 +20,62 @@ namespace {
 
 constexpr int64_t kPixelBlock = 32;
 
-// One block of reference pixels at a time: results go to a (groups, D, block) buffer first, so
-// the output is written in contiguous runs instead of G * D scattered floats per pixel.
+#if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__)
+#define ZIPMVS_CLONES __attribute__((target_clones("avx512f", "avx2", "default")))
+#else
+#define ZIPMVS_CLONES
+#endif
+
+struct Camera {
+  float ox, oy, oz;  // K_src t
+  float nx, ny;      // 2 / (W_s - 1), 2 / (H_s - 1): grid normalisation
+  float wx, wy;      // W_s - 1, H_s - 1: grid_sample's un-normalisation
+  int32_t ws, hs, channels;
+  float min_z;
+};
+
+// Projection of a run of n pixels under one hypothesis, branch-free so it vectorises: the four
+// bilinear corners' element offsets into the channels-last source (clamped into the image) and
+// their weights, zero for a corner outside the image or a point behind the camera. The float
+// operations are the eager path's (normalised grid, then grid_sample's un-normalisation).
+ZIPMVS_CLONES
+void project_run(const float* rx, const float* ry, const float* rz, const float* d, int n,
+                 const Camera& cam, int32_t* corner, float* weight) {
+  const float umax = static_cast<float>(cam.ws) + 1.0f, vmax = static_cast<float>(cam.hs) + 1.0f;
+  for (int q = 0; q < n; ++q) {
+    const float z = rz[q] * d[q] + cam.oz;
+    const bool front = z > cam.min_z;
+    const float zs = front ? z : 1.0f;
+    const float gx = (rx[q] * d[q] + cam.ox) / zs * cam.nx - 1.0f;
+    const float gy = (ry[q] * d[q] + cam.oy) / zs * cam.ny - 1.0f;
+    float u = (gx + 1.0f) / 2.0f * cam.wx;
+    float v = (gy + 1.0f) / 2.0f * cam.wy;
+    // Far outside (or NaN-free garbage behind the camera): pin to just outside the image.
+    u = u < -2.0f ? -2.0f : (u > umax ? umax : u);
+    v = v < -2.0f ? -2.0f : (v > vmax ? vmax : v);
+    const int32_t x0 = static_cast<int32_t>(u + 2.0f) - 2;  // floor for u >= -2
+    const int32_t y0 = static_cast<int32_t>(v + 2.0f) - 2;
+    const float ax = u - static_cast<float>(x0), ay = v - static_cast<float>(y0);
+    const bool in_x0 = x0 >= 0 && x0 < cam.ws, in_x1 = x0 + 1 >= 0 && x0 + 1 < cam.ws;
+    const bool in_y0 = y0 >= 0 && y0 < cam.hs, in_y1 = y0 + 1 >= 0 && y0 + 1 < cam.hs;
+    const int32_t cx0 = x0 < 0 ? 0 : (x0 >= cam.ws ? cam.ws - 1 : x0);
+    const int32_t cx1 = x0 + 1 < 0 ? 0 : (x0 + 1 >= cam.ws ? cam.ws - 1 : x0 + 1);
+    const int32_t cy0 = y0 < 0 ? 0 : (y0 >= cam.hs ? cam.hs - 1 : y0);
+    const int32_t cy1 = y0 + 1 < 0 ? 0 : (y0 + 1 >= cam.hs ? cam.hs - 1 : y0 + 1);
+    corner[0 * kPixelBlock + q] = (cy0 * cam.ws + cx0) * cam.channels;
+    corner[1 * kPixelBlock + q] = (cy0 * cam.ws + cx1) * cam.channels;
+    corner[2 * kPixelBlock + q] = (cy1 * cam.ws + cx0) * cam.channels;
+    corner[3 * kPixelBlock + q] = (cy1 * cam.ws + cx1) * cam.channels;
+    weight[0 * kPixelBlock + q] = (front && in_x0 && in_y0) ? (1.f - ax) * (1.f - ay) : 0.0f;
+    weight[1 * kPixelBlock + q] = (front && in_x1 && in_y0) ? ax * (1.f - ay) : 0.0f;
+    weight[2 * kPixelBlock + q] = (front && in_x0 && in_y1) ? (1.f - ax) * ay : 0.0f;
+    weight[3 * kPixelBlock + q] = (front && in_x1 && in_y1) ? ax * ay : 0.0f;
+  }
+}
+
+// One block of reference pixels at a time: the block's projections first (project_run), then
+// per pixel the bilinear sample and the group dot products; results go to a (groups, D, block)
+// buffer, so the output is written in contiguous runs instead of G * D scattered floats per pixel.
 // REDUCE: the mean over the groups (the cost of levels 2 and 1) instead of every group.
 template <int C, int G, bool REDUCE>
 void sweep(const float* ref, const float* src, const float* rays, const float* offset,
@@ -29,58 +84,41 @@ void sweep(const float* ref, const float* src, const float* rays, const float* o
   constexpr int Cg = C / G;
   constexpr int OG = REDUCE ? 1 : G;
   const float scale = 1.0f / static_cast<float>(Cg);
-  const float wx = static_cast<float>(Ws > 1 ? Ws - 1 : 1), wy = static_cast<float>(Hs > 1 ? Hs - 1 : 1);
-  const float nx = static_cast<float>(2.0 / static_cast<double>(Ws > 1 ? Ws - 1 : 1));
-  const float ny = static_cast<float>(2.0 / static_cast<double>(Hs > 1 ? Hs - 1 : 1));
   const int64_t n_blocks = (HW + kPixelBlock - 1) / kPixelBlock;
   at::parallel_for(0, B * n_blocks, 1, [&](int64_t begin, int64_t end) {
     std::vector<float> buf(static_cast<size_t>(OG * D * kPixelBlock));
+    int32_t corner[4 * kPixelBlock];
+    float weight[4 * kPixelBlock];
     float acc[C];
     float gsum[G];
     for (int64_t blk = begin; blk < end; ++blk) {
       const int64_t b = blk / n_blocks, p0 = (blk % n_blocks) * kPixelBlock;
-      const int64_t np = HW - p0 < kPixelBlock ? HW - p0 : kPixelBlock;
+      const int n = static_cast<int>(HW - p0 < kPixelBlock ? HW - p0 : kPixelBlock);
       const float* sb = src + b * Hs * Ws * C;
-      const float* ray = rays + b * 3 * HW;
-      const float ox = offset[b * 3], oy = offset[b * 3 + 1], oz = offset[b * 3 + 2];
-      for (int64_t q = 0; q < np; ++q) {
-        const int64_t p = p0 + q;
-        const float* r = ref + (b * HW + p) * C;
-        const float rx = ray[p], ry = ray[HW + p], rz = ray[2 * HW + p];
-        const float* dep = depth + b * D * HW + p;
-        for (int64_t j = 0; j < D; ++j) {
-          const float d = dep[j * HW];
-          const float z = rz * d + oz;
-          bool any = false;
-          if (z > min_z) {
-            // Same float operations as the eager path (normalised grid, then grid_sample's
-            // un-normalisation), so both sample at the same positions.
-            const float gx = (rx * d + ox) / z * nx - 1.0f;
-            const float gy = (ry * d + oy) / z * ny - 1.0f;
-            const float u = (gx + 1.0f) / 2.0f * wx;
-            const float v = (gy + 1.0f) / 2.0f * wy;
-            if (u > -1.0f && v > -1.0f && u < static_cast<float>(Ws) && v < static_cast<float>(Hs)) {
-              const float fx = std::floor(u), fy = std::floor(v);
-              const int64_t x0 = static_cast<int64_t>(fx), y0 = static_cast<int64_t>(fy);
-              const float ax = u - fx, ay = v - fy;
-              const float w[4] = {(1.f - ax) * (1.f - ay), ax * (1.f - ay), (1.f - ax) * ay, ax * ay};
-              const int64_t xs[4] = {x0, x0 + 1, x0, x0 + 1};
-              const int64_t ys[4] = {y0, y0, y0 + 1, y0 + 1};
-              for (int c = 0; c < C; ++c) acc[c] = 0.f;
-              for (int k = 0; k < 4; ++k) {
-                if (xs[k] < 0 || xs[k] >= Ws || ys[k] < 0 || ys[k] >= Hs) continue;
-                any = true;
-                const float wk = w[k];
-                const float* s = sb + (ys[k] * Ws + xs[k]) * C;
-                for (int c = 0; c < C; ++c) acc[c] += wk * s[c];
-              }
-            }
-          }
+      const float* ray = rays + b * 3 * HW + p0;
+      const Camera cam{offset[b * 3], offset[b * 3 + 1], offset[b * 3 + 2],
+                       static_cast<float>(2.0 / static_cast<double>(Ws > 1 ? Ws - 1 : 1)),
+                       static_cast<float>(2.0 / static_cast<double>(Hs > 1 ? Hs - 1 : 1)),
+                       static_cast<float>(Ws > 1 ? Ws - 1 : 1), static_cast<float>(Hs > 1 ? Hs - 1 : 1),
+                       static_cast<int32_t>(Ws), static_cast<int32_t>(Hs), C, min_z};
+      for (int64_t j = 0; j < D; ++j) {
+        project_run(ray, ray + HW, ray + 2 * HW, depth + (b * D + j) * HW + p0, n, cam, corner, weight);
+        for (int q = 0; q < n; ++q) {
+          const float* r = ref + (b * HW + p0 + q) * C;
+          const float* s0 = sb + corner[q];
+          const float* s1 = sb + corner[kPixelBlock + q];
+          const float* s2 = sb + corner[2 * kPixelBlock + q];
+          const float* s3 = sb + corner[3 * kPixelBlock + q];
+          const float w0 = weight[q], w1 = weight[kPixelBlock + q];
+          const float w2 = weight[2 * kPixelBlock + q], w3 = weight[3 * kPixelBlock + q];
+          // Same accumulation order as grid_sample: nw, ne, sw, se.
+          for (int c = 0; c < C; ++c) acc[c] = w0 * s0[c];
+          for (int c = 0; c < C; ++c) acc[c] += w1 * s1[c];
+          for (int c = 0; c < C; ++c) acc[c] += w2 * s2[c];
+          for (int c = 0; c < C; ++c) acc[c] += w3 * s3[c];
           for (int g = 0; g < G; ++g) {
             float sum = 0.f;
-            if (any) {
-              for (int c = 0; c < Cg; ++c) sum += r[g * Cg + c] * acc[g * Cg + c];
-            }
+            for (int c = 0; c < Cg; ++c) sum += r[g * Cg + c] * acc[g * Cg + c];
             gsum[g] = sum * scale;
           }
           if (REDUCE) {
@@ -93,7 +131,7 @@ void sweep(const float* ref, const float* src, const float* rays, const float* o
         }
       }
       for (int64_t row = 0; row < OG * D; ++row) {
-        std::memcpy(out + (b * OG * D + row) * HW + p0, buf.data() + row * kPixelBlock, sizeof(float) * np);
+        std::memcpy(out + (b * OG * D + row) * HW + p0, buf.data() + row * kPixelBlock, sizeof(float) * n);
       }
     }
   });
