@@ -1,8 +1,10 @@
 """zipmvs-bench: recorded hardware facts and the side-by-side backend table."""
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
+from zipmvs_ros.tools import bench
 from zipmvs_ros.tools.bench import cpu_model_name, markdown_table
 
 
@@ -24,3 +26,16 @@ def test_table_gives_each_backend_relative_to_the_first() -> None:
     assert "| torch |" in lines[0] and "| 1.00x |" in lines[0] and "| 10.0 |" in lines[0]
     assert "| onnxruntime |" in lines[1] and "| 0.50x |" in lines[1]
     assert "| 1.00x |" in lines[2]  # another case: its own first row
+
+
+def test_torch_backend_runs_the_cpu_kernels_and_torch_eager_does_not(tmp_path: Path) -> None:
+    out = tmp_path / "bench.json"
+    for pipeline in ([], ["--pipeline"]):
+        rc = bench.main([
+            "--sizes", "64x80", "--views", "2", "--repeat", "1", "--warmup", "0", "--no-memory",
+            "--backend", "torch,torch-eager", "--json", str(out), *pipeline,
+        ])
+        assert rc == 0
+        records = json.loads(out.read_text())
+        assert [(r["backend"], r["cpu_kernels"]) for r in records] == [("torch", True), ("torch-eager", False)]
+    assert bench.main(["--sizes", "64x80", "--backend", "torch-fast"]) != 0

@@ -9,7 +9,7 @@ run), rss_mb (CPU process RSS high-water mark), predicted_mb (the memory model),
 latency relative to the first, measured in the same run.
 
     zipmvs-bench --sizes 512x640 --views 2,5,6 --repeat 5 --json out/bench.json
-    zipmvs-bench --sizes 512x640 --views 5 --backend torch,onnxruntime --pipeline
+    zipmvs-bench --sizes 512x640 --views 5 --backend torch,torch-eager,onnxruntime --pipeline
     zipmvs-bench --calibrate zipmvs_ros/core/memory_calibration.json   # refit the memory model
 """
 from __future__ import annotations
@@ -44,12 +44,16 @@ from zipmvs_ros.core.pipeline import DepthEstimator
 from zipmvs_ros.model.bn_folding import fold_batchnorm
 from zipmvs_ros.model.checkpoint import load_model
 from zipmvs_ros.model.config import ZipMVSConfig
+from zipmvs_ros.model.cpu_kernels import load_cpu_kernels
 from zipmvs_ros.model.export import ExportSpec
 from zipmvs_ros.model.inference import predict
 from zipmvs_ros.model.zipmvs import ZipMVS
 from zipmvs_ros.tools.cli_common import fail, parse_int_list, setup_logging
 
 LOG = logging.getLogger("zipmvs.bench")
+# "torch" is what DepthEstimator runs (the fused CPU kernels on the CPU in fp32); "torch-eager"
+# the same network with standard ops only, to see what the kernels are worth on this machine.
+BENCH_BACKENDS = (*BACKENDS, "torch-eager")
 DEFAULT_SIZES = "256x320,512x640,1152x1600,1200x1600"
 
 
@@ -77,7 +81,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pipeline", action="store_true", help="time DepthEstimator.estimate on Frames (resize, copies) instead of the bare network")
     p.add_argument("--no-memory", action="store_true", help="skip the peak-memory run")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: default); onnxruntime uses the same count")
-    p.add_argument("--backend", default="torch", help="comma list of torch, onnxruntime (the exported graph)")
+    p.add_argument(
+        "--backend", default="torch",
+        help="comma list of torch, torch-eager (without the fused CPU kernels), onnxruntime (the exported graph)",
+    )
     p.add_argument("--json", type=Path, default=None)
     p.add_argument("--calibrate", type=Path, default=None, help="fit the memory model on this device and write/merge it into this JSON")
     p.add_argument("--calib-sizes", type=parse_sizes, default=parse_sizes("256x320,512x640"), help="sizes measured by --calibrate")
@@ -118,27 +125,37 @@ def _sync(device: torch.device) -> None:
 def _callable(
     model: ZipMVS, hw: tuple[int, int], views: int, dtype: str, device: torch.device, backend: str, pipeline: bool,
     coefficients: MemoryCoefficients | None,
-) -> Callable[[], Any]:
-    """One forward of ``backend`` (onnxruntime: a fresh session, exported in memory)."""
+) -> tuple[Callable[[], Any], bool]:
+    """One forward of ``backend`` (onnxruntime: a fresh session, exported in memory), and whether
+    it runs the fused CPU kernels."""
+    kernels = backend == "torch"
+    runtime = "torch" if backend == "torch-eager" else backend
     if pipeline:
         est = DepthEstimator(
-            model, device, dtype, inference_hw=hw, coefficients=coefficients or MemoryCoefficients(0, 0, 0), backend=backend
+            model, device, dtype, inference_hw=hw, coefficients=coefficients or MemoryCoefficients(0, 0, 0),
+            backend=runtime, cpu_kernels=kernels,
         )
         frames = synthetic_frames(hw, views)
         est.prepare(hw, views)  # onnxruntime: export before timing
-        return lambda: est.estimate(frames[0], frames[1:], 1.0, 10.0)
+        return (lambda: est.estimate(frames[0], frames[1:], 1.0, 10.0)), est.model.use_cpu_kernels
     inputs = synthetic_inputs(hw, views, device)
     if backend == "onnxruntime":
         net = OnnxRuntimeNetwork.from_model(model, ExportSpec(hw[0], hw[1], views), device=device)
-        return lambda: net.run(*inputs)
-    return lambda: predict(model, *inputs, dtype=dtype)
+        return (lambda: net.run(*inputs)), False
+    use_kernels = kernels and device.type == "cpu" and dtype == "fp32" and load_cpu_kernels() is not None
+
+    def forward() -> Any:
+        model.use_cpu_kernels = use_kernels
+        return predict(model, *inputs, dtype=dtype)
+
+    return forward, use_kernels
 
 
 def bench_one(
     model: ZipMVS, hw: tuple[int, int], views: int, dtype: str, device: torch.device, args: argparse.Namespace,
     coefficients: MemoryCoefficients | None, backend: str = "torch",
 ) -> dict[str, Any]:
-    call = _callable(model, hw, views, dtype, device, backend, args.pipeline, coefficients)
+    call, kernels = _callable(model, hw, views, dtype, device, backend, args.pipeline, coefficients)
     record: dict[str, Any] = {}
     if backend == "onnxruntime" and not args.no_memory:
         # onnxruntime keeps its arena after the first run: the first run's growth is the peak.
@@ -157,8 +174,9 @@ def bench_one(
         "mode": "pipeline" if args.pipeline else "network", "source_features": model.config.source_features,
         "latency_s": statistics.median(times), "latency_min_s": min(times), "latency_max_s": max(times),
         "repeat": args.repeat, "cpu": cpu_model_name(), "torch_threads": torch.get_num_threads(),
+        "cpu_kernels": kernels,
     })
-    if backend == "torch" and not args.no_memory:
+    if backend != "onnxruntime" and not args.no_memory:
         _, peak = measure_peak(call, device)
         record["peak_mb"] = peak.torch_mb
         record["rss_mb"] = peak.rss_mb
@@ -258,11 +276,11 @@ def main(argv: list[str] | None = None) -> int:
         model = fold_batchnorm(model)  # what DepthEstimator runs
         dtypes = [d.strip() for d in args.dtype.split(",") if d.strip()]
         backends = [b.strip() for b in args.backend.split(",") if b.strip()]
-        unknown = set(backends) - set(BACKENDS)
+        unknown = set(backends) - set(BENCH_BACKENDS)
         if unknown:
-            return fail(f"--backend must be a comma list of {', '.join(BACKENDS)}, got {sorted(unknown)}")
+            return fail(f"--backend must be a comma list of {', '.join(BENCH_BACKENDS)}, got {sorted(unknown)}")
         if args.calibrate is not None:
-            for backend in backends:
+            for backend in dict.fromkeys("torch" if b == "torch-eager" else b for b in backends):
                 run_calibration(model, device, dtypes, args.calibrate, args.calib_sizes, backend)
             print(f"wrote memory calibration to {args.calibrate}")
             return 0
@@ -271,7 +289,8 @@ def main(argv: list[str] | None = None) -> int:
             for hw in args.sizes:
                 for views in args.views:
                     for backend in backends:
-                        coef = load_shipped_coefficients(calibration_key(device, dtype, model.config.source_features, backend))
+                        runtime = "torch" if backend == "torch-eager" else backend
+                        coef = load_shipped_coefficients(calibration_key(device, dtype, model.config.source_features, runtime))
                         rec = bench_one(model, hw, views, dtype, device, args, coef, backend)
                         rec["hardware"] = hardware(device)
                         records.append(rec)
