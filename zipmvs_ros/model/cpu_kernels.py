@@ -27,6 +27,7 @@ import os
 import shutil
 import subprocess
 import sys
+import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -88,14 +89,18 @@ def load_cpu_kernels() -> CpuKernels | None:
     try:
         from torch.utils import cpp_extension
 
+        t0 = time.perf_counter()
+        name = library_name()
+        LOGGER.info("loading the fused CPU kernels %s (compiled on first use, 10-30 s)", name)
         with _ninja_on_path():
             cpp_extension.load(
-                name=library_name(),
+                name=name,
                 sources=[str(p) for p in SOURCES],
                 extra_cflags=list(CFLAGS),
                 is_python_module=False,
                 verbose=False,
             )
+        LOGGER.info("fused CPU kernels ready in %.1f s", time.perf_counter() - t0)
         return CpuKernels(torch.ops.zipmvs.warp_group_correlation, torch.ops.zipmvs.gds_gru)
     except (ImportError, OSError, RuntimeError, subprocess.CalledProcessError) as exc:
         LOGGER.warning("fused CPU kernels not available (%s); using the eager ops", exc)
