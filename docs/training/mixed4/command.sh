@@ -6,7 +6,9 @@
 # (validation at step 500: score 0.410, below the 0.431 the shipped soup scored in the session-3
 # scan on the same validation sets, so best.pt here is not shipped).
 # Session 4 resumed it at step 1000 and, at step 3000 (before the schedule's first decay), cut it
-# from 10,000 to 8,000 steps so its learning-rate schedule completes within that session.
+# from 10,000 to 8,000 steps so its learning-rate schedule completes within that session; it
+# finished there (13:24). Best validation: step 7,500, score 0.460. The session-4 shipped weights
+# are the soup of its steps 7,000 / 7,300 / 7,500 / 7,800 / 8,000 (docs/training/soup4_interpolation.json).
 cd "$(dirname "$0")/../../.."
 export OMP_WAIT_POLICY=PASSIVE
 mkdir -p runs/mixed4
