@@ -214,7 +214,7 @@ def test_depth_estimator_uses_the_kernels_on_cpu_and_can_do_without(kernels: ck.
     b = eager.estimate(frames[0], frames[1:], 0.5, 6.0)
     np.testing.assert_allclose(a.depth, b.depth, rtol=1e-4)
     # No compiler on the robot: the estimator runs the eager path.
-    monkeypatch.setattr("zipmvs_ros.core.pipeline.load_cpu_kernels", lambda: None)
+    monkeypatch.setattr("zipmvs_ros.model.cpu_kernels.load_cpu_kernels", lambda: None)
     without = DepthEstimator(model, inference_hw=(48, 64))
     assert not without.model.use_cpu_kernels
     np.testing.assert_allclose(without.estimate(frames[0], frames[1:], 0.5, 6.0).depth, b.depth, rtol=1e-6)

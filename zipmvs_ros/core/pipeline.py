@@ -25,7 +25,7 @@ from zipmvs_ros.model.bn_folding import fold_batchnorm
 from zipmvs_ros.model.checkpoint import load_model
 from zipmvs_ros.model.export import ExportSpec
 from zipmvs_ros.model.inference import DTYPES, predict
-from zipmvs_ros.model.cpu_kernels import load_cpu_kernels
+from zipmvs_ros.model.cpu_kernels import cpu_kernels_apply
 from zipmvs_ros.model.zipmvs import ZipMVS
 
 LOG = logging.getLogger(__name__)
@@ -127,8 +127,7 @@ class DepthEstimator:
             raise ConfigError(f"inference size must be at least 16x16, got {inference_hw}")
         # Inference copy with BatchNorm folded into the convolutions (same result, less work).
         self.model = fold_batchnorm(model).to(self.device)
-        fused = cpu_kernels and backend == "torch" and self.device.type == "cpu" and dtype == "fp32"
-        self.model.use_cpu_kernels = fused and load_cpu_kernels() is not None
+        self.model.use_cpu_kernels = cpu_kernels and backend == "torch" and cpu_kernels_apply(self.device, dtype)
         self.dtype = dtype
         self.inference_hw = tuple(inference_hw) if inference_hw is not None else None
         self.max_dim = max_dim

@@ -36,7 +36,9 @@ import torch
 
 LOGGER = logging.getLogger(__name__)
 
-SOURCES = tuple(Path(__file__).with_name("csrc") / name for name in ("warp_correlation.cpp", "gds_gru.cpp"))
+CSRC = Path(__file__).with_name("csrc")
+SOURCES = tuple(CSRC / name for name in ("warp_correlation.cpp", "gds_gru.cpp"))
+HEADERS = (CSRC / "target_clones.h",)
 LIBRARY_NAME = "zipmvs_cpu_kernels"
 # Portable flags: the build cache may be shared between machines (a container image), so no
 # -march=native (the GRU kernel carries its own AVX-512 / AVX2 clones, picked at load time).
@@ -77,7 +79,7 @@ def library_name() -> str:
     """Build name with a digest of the sources and flags: two package versions on one machine
     (or a process still running the old one) never share or rebuild each other's library."""
     digest = hashlib.sha256()
-    for path in SOURCES:
+    for path in (*SOURCES, *HEADERS):
         digest.update(path.read_bytes())
     digest.update(" ".join(CFLAGS).encode())
     return f"{LIBRARY_NAME}_{digest.hexdigest()[:12]}"
@@ -105,6 +107,11 @@ def load_cpu_kernels() -> CpuKernels | None:
     except (ImportError, OSError, RuntimeError, subprocess.CalledProcessError) as exc:
         LOGGER.warning("fused CPU kernels not available (%s); using the eager ops", exc)
         return None
+
+
+def cpu_kernels_apply(device: torch.device, dtype: str) -> bool:
+    """Whether inference on ``device`` in ``dtype`` ("fp32", ...) can run the kernels (built here)."""
+    return device.type == "cpu" and dtype == "fp32" and load_cpu_kernels() is not None
 
 
 def fused_group_correlation(

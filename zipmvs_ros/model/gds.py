@@ -141,8 +141,8 @@ class DepthSpeculator(nn.Module):
         w_h_zr = self.gate_h_zr.weight[:, :, 0, 0]
         w_h_c = self.gate_h_c.weight[:, :, 0, 0]
         hd = self.hidden
+        # The kernel has no backward; ZipMVS passes kernels only for float32 CPU inference.
         use_kernel = kernels is not None and not torch.is_grad_enabled() and hd <= GRU_MAX_HIDDEN
-        use_kernel = use_kernel and feature.device.type == "cpu" and feature.dtype == torch.float32
         outs = []
         # One direction at a time: memory holds a single hidden state, not K of them.
         for k in range(self.directions):
@@ -156,16 +156,14 @@ class DepthSpeculator(nn.Module):
             sampled = sampled.view(b, self.samples, h * w).transpose(0, 1).reshape(self.samples, 1, n_pix)
             if use_kernel:
                 hid = fused_gru(kernels, fx_init, fx_gates, w_init_d, w_gate_d, w_h_zr, w_h_c, sampled)
-                hid_map = hid.view(hd, b, h, w).transpose(0, 1)
-                outs.append(self.head(hid_map.contiguous(memory_format=layout)).contiguous())
-                continue
-            hid = torch.tanh(torch.addcmul(fx_init, w_init_d, sampled[0]))
-            for step in range(1, self.samples):
-                gates = torch.addcmul(fx_gates, w_gate_d, sampled[step])
-                zr = torch.sigmoid(torch.addmm(gates[: 2 * hd], w_h_zr, hid))
-                z, r = zr[:hd], zr[hd:]
-                cand = torch.tanh(torch.addmm(gates[2 * hd :], w_h_c, r * hid))
-                hid = torch.lerp(hid, cand, z)
+            else:
+                hid = torch.tanh(torch.addcmul(fx_init, w_init_d, sampled[0]))
+                for step in range(1, self.samples):
+                    gates = torch.addcmul(fx_gates, w_gate_d, sampled[step])
+                    zr = torch.sigmoid(torch.addmm(gates[: 2 * hd], w_h_zr, hid))
+                    z, r = zr[:hd], zr[hd:]
+                    cand = torch.tanh(torch.addmm(gates[2 * hd :], w_h_c, r * hid))
+                    hid = torch.lerp(hid, cand, z)
             hid_map = hid.view(hd, b, h, w).transpose(0, 1)
             outs.append(self.head(hid_map.contiguous(memory_format=layout)).contiguous())
         out = torch.stack(outs, dim=1)  # (B, K, 2, H, W)

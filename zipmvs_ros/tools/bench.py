@@ -44,7 +44,7 @@ from zipmvs_ros.core.pipeline import DepthEstimator
 from zipmvs_ros.model.bn_folding import fold_batchnorm
 from zipmvs_ros.model.checkpoint import load_model
 from zipmvs_ros.model.config import ZipMVSConfig
-from zipmvs_ros.model.cpu_kernels import load_cpu_kernels
+from zipmvs_ros.model.cpu_kernels import cpu_kernels_apply
 from zipmvs_ros.model.export import ExportSpec
 from zipmvs_ros.model.inference import predict
 from zipmvs_ros.model.zipmvs import ZipMVS
@@ -54,6 +54,11 @@ LOG = logging.getLogger("zipmvs.bench")
 # "torch" is what DepthEstimator runs (the fused CPU kernels on the CPU in fp32); "torch-eager"
 # the same network with standard ops only, to see what the kernels are worth on this machine.
 BENCH_BACKENDS = (*BACKENDS, "torch-eager")
+
+
+def _runtime(backend: str) -> str:
+    """The DepthEstimator backend (and memory calibration) a bench backend runs on."""
+    return "torch" if backend == "torch-eager" else backend
 DEFAULT_SIZES = "256x320,512x640,1152x1600,1200x1600"
 
 
@@ -129,11 +134,10 @@ def _callable(
     """One forward of ``backend`` (onnxruntime: a fresh session, exported in memory), and whether
     it runs the fused CPU kernels."""
     kernels = backend == "torch"
-    runtime = "torch" if backend == "torch-eager" else backend
     if pipeline:
         est = DepthEstimator(
             model, device, dtype, inference_hw=hw, coefficients=coefficients or MemoryCoefficients(0, 0, 0),
-            backend=runtime, cpu_kernels=kernels,
+            backend=_runtime(backend), cpu_kernels=kernels,
         )
         frames = synthetic_frames(hw, views)
         est.prepare(hw, views)  # onnxruntime: export before timing
@@ -142,7 +146,7 @@ def _callable(
     if backend == "onnxruntime":
         net = OnnxRuntimeNetwork.from_model(model, ExportSpec(hw[0], hw[1], views), device=device)
         return (lambda: net.run(*inputs)), False
-    use_kernels = kernels and device.type == "cpu" and dtype == "fp32" and load_cpu_kernels() is not None
+    use_kernels = kernels and cpu_kernels_apply(device, dtype)
 
     def forward() -> Any:
         model.use_cpu_kernels = use_kernels
@@ -280,7 +284,7 @@ def main(argv: list[str] | None = None) -> int:
         if unknown:
             return fail(f"--backend must be a comma list of {', '.join(BENCH_BACKENDS)}, got {sorted(unknown)}")
         if args.calibrate is not None:
-            for backend in dict.fromkeys("torch" if b == "torch-eager" else b for b in backends):
+            for backend in dict.fromkeys(_runtime(b) for b in backends):
                 run_calibration(model, device, dtypes, args.calibrate, args.calib_sizes, backend)
             print(f"wrote memory calibration to {args.calibrate}")
             return 0
@@ -289,8 +293,7 @@ def main(argv: list[str] | None = None) -> int:
             for hw in args.sizes:
                 for views in args.views:
                     for backend in backends:
-                        runtime = "torch" if backend == "torch-eager" else backend
-                        coef = load_shipped_coefficients(calibration_key(device, dtype, model.config.source_features, runtime))
+                        coef = load_shipped_coefficients(calibration_key(device, dtype, model.config.source_features, _runtime(backend)))
                         rec = bench_one(model, hw, views, dtype, device, args, coef, backend)
                         rec["hardware"] = hardware(device)
                         records.append(rec)

@@ -15,6 +15,8 @@
 #include <ATen/ATen.h>
 #include <ATen/Parallel.h>
 
+#include "target_clones.h"
+
 #include <cstdint>
 #include <cstring>
 
@@ -22,12 +24,6 @@ namespace {
 
 constexpr int kBlock = 64;
 constexpr int kMaxHidden = 32;
-
-#if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__)
-#define ZIPMVS_CLONES __attribute__((target_clones("avx512f", "avx2", "default")))
-#else
-#define ZIPMVS_CLONES
-#endif
 
 // exp on a block: Cephes expf (range reduction by ln 2, degree-5 polynomial, 2^n from exponent
 // bits), |r| <= ln 2 / 2. Three plain loops so each vectorises (the bit reinterpretation is one block memcpy).

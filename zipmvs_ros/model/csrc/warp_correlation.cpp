@@ -11,6 +11,8 @@
 #include <ATen/ATen.h>
 #include <ATen/Parallel.h>
 
+#include "target_clones.h"
+
 #include <cmath>
 #include <cstdint>
 #include <cstring>
@@ -19,12 +21,6 @@
 namespace {
 
 constexpr int64_t kPixelBlock = 32;
-
-#if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__)
-#define ZIPMVS_CLONES __attribute__((target_clones("avx512f", "avx2", "default")))
-#else
-#define ZIPMVS_CLONES
-#endif
 
 struct Camera {
   float ox, oy, oz;  // K_src t
