@@ -78,25 +78,41 @@ def test_kernel_accepts_channels_last_inputs(kernels: ck.CpuKernels) -> None:
 
 
 @pytest.mark.parametrize("hidden, samples", [(8, 4), (5, 3), (16, 2)])
-def test_gru_kernel_equals_eager_loop(kernels: ck.CpuKernels, hidden: int, samples: int) -> None:
-    """Pixel counts that are not a multiple of the kernel's block, large pre-activations (the
-    exp clamp) and every hidden size up to the config's."""
+def test_gru_kernel_equals_eager_sampling_and_loop(kernels: ck.CpuKernels, hidden: int, samples: int) -> None:
+    """Pixel counts that are not a multiple of the kernel's block, two batch elements, samples
+    off every image border (border padding), large pre-activations (the exp clamp) and every
+    hidden size up to the config's."""
     g = torch.Generator().manual_seed(hidden)
-    n = 1000 + hidden
+    b, h, w = 2, 13, 37 + hidden
+    n = b * h * w
     fx_init = 3.0 * torch.randn(hidden, n, generator=g)
     fx_gates = 3.0 * torch.randn(3 * hidden, n, generator=g)
     fx_gates[:, :7] *= 40.0
     w_init_d, w_gate_d = torch.randn(hidden, 1, generator=g), torch.randn(3 * hidden, 1, generator=g)
-    w_zr, w_c = torch.randn(2 * hidden, hidden, generator=g), torch.randn(hidden, hidden, generator=g)
-    sampled = torch.rand(samples, 1, n, generator=g)
+    # Hidden weights of a trained GRU's size (|W| ~ 0.3): with N(0, 1) ones the recurrence
+    # amplifies float rounding of the samples ~1000x over three steps.
+    w_zr, w_c = 0.3 * torch.randn(2 * hidden, hidden, generator=g), 0.3 * torch.randn(hidden, hidden, generator=g)
+    norm_depth = torch.rand(b, 1, h, w, generator=g)
+    outer = 6.0 * torch.randn(b, 2, h, w, generator=g)  # many samples leave the image
+    fractions = torch.arange(samples, 0, -1, dtype=torch.float32) / samples
+    # The eager path of DepthSpeculator: grid in [-1, 1], grid_sample with border padding.
+    ys, xs = torch.meshgrid(torch.arange(h, dtype=torch.float32), torch.arange(w, dtype=torch.float32), indexing="ij")
+    offsets = outer.permute(0, 2, 3, 1).unsqueeze(1) * fractions.view(1, -1, 1, 1, 1)  # (B, S, H, W, 2)
+    gx = (xs + offsets[..., 0]) * (2.0 / (w - 1)) - 1.0
+    gy = (ys + offsets[..., 1]) * (2.0 / (h - 1)) - 1.0
+    assert bool((gx.abs() > 1).any()) and bool((gy.abs() > 1).any())
+    grid = torch.stack([gx, gy], dim=-1).view(b, samples * h, w, 2)
+    sampled = torch.nn.functional.grid_sample(norm_depth, grid, mode="bilinear", padding_mode="border", align_corners=True)
+    sampled = sampled.view(b, samples, h * w).transpose(0, 1).reshape(samples, 1, n)
     hid = torch.tanh(torch.addcmul(fx_init, w_init_d, sampled[0]))
     for step in range(1, samples):
         gates = torch.addcmul(fx_gates, w_gate_d, sampled[step])
         zr = torch.sigmoid(torch.addmm(gates[: 2 * hidden], w_zr, hid))
         cand = torch.tanh(torch.addmm(gates[2 * hidden :], w_c, zr[hidden:] * hid))
         hid = torch.lerp(hid, cand, zr[:hidden])
-    got = ck.fused_gru(kernels, fx_init, fx_gates, w_init_d, w_gate_d, w_zr, w_c, sampled)
-    torch.testing.assert_close(got, hid, rtol=0, atol=2e-6)
+    got = ck.fused_gru(kernels, fx_init, fx_gates, w_init_d, w_gate_d, w_zr, w_c, norm_depth, outer, fractions)
+    assert got.shape == (n, hidden)
+    torch.testing.assert_close(got.t(), hid, rtol=0, atol=2e-6)
 
 
 def test_speculator_with_kernel_gives_the_eager_speculation(kernels: ck.CpuKernels) -> None:

@@ -5,9 +5,11 @@
   straight from the channels-last source feature, without materialising the (C, D, H, W) warped
   volume that ``warp_features`` + ``group_correlation`` build (same sample positions, same
   bilinear weights, same zero padding; results agree to float rounding).
-- ``gds_gru`` (csrc/gds_gru.cpp): the GDS convolutional GRU over one direction's samples, block
-  by block in cache instead of ~20 passes over (rows, pixels) matrices (exp by a polynomial with
-  ~2e-7 relative error instead of torch's; the test bounds the effect on the speculative depth).
+- ``gds_gru`` (csrc/gds_gru.cpp): one GDS direction, its depth samples (grid_sample's positions
+  and weights, border padding) and the convolutional GRU over them, block by block in cache
+  instead of ~20 passes over (rows, pixels) matrices plus the eager grid / grid_sample /
+  re-layout passes (exp by a polynomial with ~2e-7 relative error instead of torch's; the test
+  bounds the effect on the speculative depth). The hidden state comes back pixel-major.
 
 Neither has a backward: training keeps the eager path, and the network uses the kernels only
 where autograd is off (``ZipMVS.use_cpu_kernels``, set by ``DepthEstimator``).
@@ -51,6 +53,7 @@ Op = Callable[..., torch.Tensor]
 # (channels, groups) the sweep kernel is compiled for (the default config uses (16|32|64, 8)).
 SWEEP_SUPPORTED = frozenset((c, g) for c in (8, 16, 32, 64) for g in (4, 8))
 GRU_MAX_HIDDEN = 32
+GRU_MAX_SAMPLES = 16
 
 
 @dataclass(frozen=True)
@@ -162,19 +165,26 @@ def fused_gru(
     w_gate_d: torch.Tensor,
     w_h_zr: torch.Tensor,
     w_h_c: torch.Tensor,
-    sampled: torch.Tensor,
+    norm_depth: torch.Tensor,
+    outer: torch.Tensor,
+    fractions: torch.Tensor,
 ) -> torch.Tensor:
-    """The GDS GRU's last hidden state, as the eager loop in ``DepthSpeculator.forward``.
+    """One GDS direction: its depth samples and the GRU's last hidden state, as the eager path
+    in ``DepthSpeculator.forward`` (grid_sample with border padding, then the GRU loop).
 
     Args:
-        fx_init (hd, N), fx_gates (3hd, N): feature parts of the initial state and of the gates.
+        fx_init (hd, N), fx_gates (3hd, N): feature parts of the initial state and of the gates,
+            N = B H W pixels in (b, y, x) order.
         w_init_d (hd, 1), w_gate_d (3hd, 1): weights of the sampled depth in them.
         w_h_zr (2hd, hd), w_h_c (hd, hd): hidden-state weights of the gates and the candidate.
-        sampled: (S, 1, N) or (S, N) normalised inverse depth samples, outermost first.
+        norm_depth: (B, 1, H, W) normalised inverse depth to sample.
+        outer: (B, 2, H, W) offset (dx, dy) in pixels of the outermost sample.
+        fractions: (S,) each sample's fraction of ``outer``, outermost first.
 
     Returns:
-        (hd, N).
+        (N, hd): the hidden state pixel-major (a channels-last map once viewed as (B, H, W, hd)).
     """
+    b, _, h, w = norm_depth.shape
     return kernels.gds_gru(
         fx_init.contiguous(),
         fx_gates.contiguous(),
@@ -182,5 +192,9 @@ def fused_gru(
         w_gate_d.reshape(-1).contiguous(),
         w_h_zr.contiguous(),
         w_h_c.contiguous(),
-        sampled.reshape(sampled.shape[0], -1).contiguous(),
+        norm_depth.reshape(b, h, w).contiguous(),
+        outer.contiguous(),
+        fractions.float().contiguous(),
+        2.0 / max(w - 1, 1),
+        2.0 / max(h - 1, 1),
     )

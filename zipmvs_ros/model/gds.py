@@ -27,7 +27,8 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from zipmvs_ros.model.cpu_kernels import GRU_MAX_HIDDEN, CpuKernels, fused_gru
+from zipmvs_ros.model import onednn_fused
+from zipmvs_ros.model.cpu_kernels import GRU_MAX_HIDDEN, GRU_MAX_SAMPLES, CpuKernels, fused_gru
 
 
 def _to_normalised_inverse(depth: torch.Tensor, d_min: torch.Tensor, d_max: torch.Tensor) -> torch.Tensor:
@@ -83,6 +84,21 @@ class DepthSpeculator(nn.Module):
         fractions = torch.arange(samples, 0, -1, dtype=torch.float32) / samples  # outermost first
         self.register_buffer("fractions", fractions, persistent=False)
 
+    def _outer_offsets(self, learned: torch.Tensor, k: int) -> torch.Tensor:
+        """(B, 2, H, W) offset (dx, dy) in pixels of direction ``k``'s outermost sample, from the
+        learned offsets (B, 2K, H, W)."""
+        base = (self.unit_dirs[k] * self.radius).to(learned.dtype).view(1, 2, 1, 1)
+        return base + learned[:, 2 * k : 2 * k + 2]
+
+    def _head(self, hid_map: torch.Tensor) -> torch.Tensor:
+        """Depth head on a hidden map (B, hd, H, W) -> (B, 2, H, W); at CPU inference each conv
+        with its ReLU is one oneDNN call (same function)."""
+        if not onednn_fused.applies(hid_map, self):
+            return self.head(hid_map)
+        x = onednn_fused.conv(hid_map, self.head[0], relu=True)
+        x = onednn_fused.conv(x, self.head[2], relu=True)
+        return onednn_fused.conv(x, self.head[4], relu=False)
+
     def sample_offsets(self, learned: torch.Tensor, k: int) -> torch.Tensor:
         """Pixel offsets of direction ``k``'s samples.
 
@@ -93,8 +109,7 @@ class DepthSpeculator(nn.Module):
         Returns:
             (B, S, H, W, 2) offsets (dx, dy) in pixels, outermost sample first (index 0).
         """
-        base = (self.unit_dirs[k] * self.radius).to(learned.dtype).view(1, 2, 1, 1)
-        outer = (base + learned[:, 2 * k : 2 * k + 2]).permute(0, 2, 3, 1)  # (B, H, W, 2)
+        outer = self._outer_offsets(learned, k).permute(0, 2, 3, 1)  # (B, H, W, 2)
         frac = self.fractions.to(learned.dtype).view(1, -1, 1, 1, 1)
         return outer.unsqueeze(1) * frac
 
@@ -122,11 +137,6 @@ class DepthSpeculator(nn.Module):
         # copy is a temporary, freed before the GRU's buffers exist).
         layout = torch.channels_last if feature.device.type == "cpu" else torch.contiguous_format
         learned = self.offset_conv(feature.contiguous(memory_format=layout)).contiguous()  # (B, 2K, H, W)
-        ys, xs = torch.meshgrid(
-            torch.arange(h, device=feature.device, dtype=feature.dtype),
-            torch.arange(w, device=feature.device, dtype=feature.dtype),
-            indexing="ij",
-        )
         # The 1x1-conv GRU runs on a (channels, pixels) matrix: the same arithmetic as the convs;
         # every gate slice is a contiguous block of rows, the pre-activations are single addmm /
         # addcmul calls, and for B = 1 the feature and the hidden map are views (no copies).
@@ -142,21 +152,33 @@ class DepthSpeculator(nn.Module):
         w_h_c = self.gate_h_c.weight[:, :, 0, 0]
         hd = self.hidden
         # The kernel has no backward; ZipMVS passes kernels only for float32 CPU inference.
-        use_kernel = kernels is not None and not torch.is_grad_enabled() and hd <= GRU_MAX_HIDDEN
+        use_kernel = (
+            kernels is not None and not torch.is_grad_enabled() and hd <= GRU_MAX_HIDDEN and self.samples <= GRU_MAX_SAMPLES
+        )
+        if not use_kernel:
+            ys, xs = torch.meshgrid(
+                torch.arange(h, device=feature.device, dtype=feature.dtype),
+                torch.arange(w, device=feature.device, dtype=feature.dtype),
+                indexing="ij",
+            )
         outs = []
         # One direction at a time: memory holds a single hidden state, not K of them.
         for k in range(self.directions):
-            offsets = self.sample_offsets(learned, k)  # (B, S, H, W, 2)
-            gx = (xs + offsets[..., 0]) * (2.0 / max(w - 1, 1)) - 1.0
-            gy = (ys + offsets[..., 1]) * (2.0 / max(h - 1, 1)) - 1.0
-            del offsets
-            grid = torch.stack([gx, gy], dim=-1).view(b, self.samples * h, w, 2)
-            sampled = F.grid_sample(norm_depth, grid, mode="bilinear", padding_mode="border", align_corners=True)
-            # (S, 1, N): step-major rows of sampled normalised inverse depth.
-            sampled = sampled.view(b, self.samples, h * w).transpose(0, 1).reshape(self.samples, 1, n_pix)
             if use_kernel:
-                hid = fused_gru(kernels, fx_init, fx_gates, w_init_d, w_gate_d, w_h_zr, w_h_c, sampled)
+                # Sampling and GRU in one pass; the hidden state comes back pixel-major, i.e. a
+                # channels-last (B, hd, H, W) map without a copy.
+                outer = self._outer_offsets(learned, k)
+                rows = fused_gru(kernels, fx_init, fx_gates, w_init_d, w_gate_d, w_h_zr, w_h_c, norm_depth, outer, self.fractions)
+                hid_map = rows.view(b, h, w, hd).permute(0, 3, 1, 2)
             else:
+                offsets = self.sample_offsets(learned, k)  # (B, S, H, W, 2)
+                gx = (xs + offsets[..., 0]) * (2.0 / max(w - 1, 1)) - 1.0
+                gy = (ys + offsets[..., 1]) * (2.0 / max(h - 1, 1)) - 1.0
+                del offsets
+                grid = torch.stack([gx, gy], dim=-1).view(b, self.samples * h, w, 2)
+                sampled = F.grid_sample(norm_depth, grid, mode="bilinear", padding_mode="border", align_corners=True)
+                # (S, 1, N): step-major rows of sampled normalised inverse depth.
+                sampled = sampled.view(b, self.samples, h * w).transpose(0, 1).reshape(self.samples, 1, n_pix)
                 hid = torch.tanh(torch.addcmul(fx_init, w_init_d, sampled[0]))
                 for step in range(1, self.samples):
                     gates = torch.addcmul(fx_gates, w_gate_d, sampled[step])
@@ -164,8 +186,8 @@ class DepthSpeculator(nn.Module):
                     z, r = zr[:hd], zr[hd:]
                     cand = torch.tanh(torch.addmm(gates[2 * hd :], w_h_c, r * hid))
                     hid = torch.lerp(hid, cand, z)
-            hid_map = hid.view(hd, b, h, w).transpose(0, 1)
-            outs.append(self.head(hid_map.contiguous(memory_format=layout)).contiguous())
+                hid_map = hid.view(hd, b, h, w).transpose(0, 1).contiguous(memory_format=layout)
+            outs.append(self._head(hid_map).contiguous())
         out = torch.stack(outs, dim=1)  # (B, K, 2, H, W)
         cand_norm = (norm_depth + out[:, :, 0]).clamp(0.0, 1.0)  # (B,K,H,W)
         scores = out[:, :, 1]

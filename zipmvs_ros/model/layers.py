@@ -7,6 +7,8 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from zipmvs_ros.model import onednn_fused
+
 
 class ConvBnReLU(nn.Sequential):
     """2D conv (no bias) -> BatchNorm -> ReLU. Input (B, C_in, H, W) -> (B, C_out, H', W')."""
@@ -17,6 +19,12 @@ class ConvBnReLU(nn.Sequential):
             nn.BatchNorm2d(c_out),
             nn.ReLU(inplace=True),
         )
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        # Folded (BatchNorm an Identity) at CPU inference: conv + ReLU as one oneDNN call.
+        if isinstance(self[1], nn.Identity) and onednn_fused.applies(x, self):
+            return onednn_fused.conv(x, self[0], relu=True)
+        return super().forward(x)
 
 
 def _depth_taps_supported(kernel: tuple[int, ...], padding: tuple[int, ...], dilation: tuple[int, ...], groups: int) -> bool:

@@ -12,6 +12,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from zipmvs_ros.model import onednn_fused
 from zipmvs_ros.model.layers import Conv3d, ConvBnReLU3d, ConvTranspose3d, resize_to
 
 
@@ -28,6 +29,12 @@ class _Up(nn.Module):
         y = resize_to(torch.relu(self.bn(self.deconv(x))), tuple(skip.shape[2:]))
         # In place only without autograd: ReLU's backward needs its output intact.
         return y + skip if torch.is_grad_enabled() else y.add_(skip)
+
+    def fused_forward(self, x: torch.Tensor, skip: torch.Tensor) -> torch.Tensor:
+        """``forward`` for a folded decoder (``bn`` is Identity) at CPU inference: the transposed
+        conv and its ReLU in one oneDNN call (channels-last-3d in and out)."""
+        y = resize_to(onednn_fused.conv_transpose(x, self.deconv, relu=True), tuple(skip.shape[2:]))
+        return y.add_(skip)
 
 
 class CostRegularization(nn.Module):
@@ -52,8 +59,36 @@ class CostRegularization(nn.Module):
         self.up1 = _Up(c1, c0, stride)
         self.prob = Conv3d(c0, 1, 3, padding=1)
 
+    def _folded(self) -> bool:
+        """Every BatchNorm folded into its convolution (``bn_folding.fold_batchnorm``)."""
+        encoders = (self.enc0, self.enc1, self.enc2, self.enc3)
+        decoders = (self.up3, self.up2, self.up1)
+        return all(isinstance(e[1], nn.Identity) for e in encoders) and all(isinstance(u.bn, nn.Identity) for u in decoders)
+
+    def _fused_forward(self, cost: torch.Tensor) -> torch.Tensor:
+        """The folded network at CPU inference, every volume channels-last-3d, each conv (or
+        transposed conv) with its ReLU one oneDNN call: the same function as ``forward`` (the
+        decoders 3-4x faster than the per-slice path, the U-Net of level 1 at 5 x 256 x 368
+        65 -> 44 ms on this project's 2-core Xeon)."""
+        cl = torch.channels_last_3d
+        # A 1-channel cost reads as contiguous either way, and oneDNN would keep enc0's output in
+        # the plain layout: convert it, the rest then stays channels-last.
+        x0 = onednn_fused.conv(cost.contiguous(memory_format=cl), self.enc0[0], relu=True).contiguous(memory_format=cl)
+        x1 = onednn_fused.conv(x0, self.enc1[0], relu=True)
+        x2 = onednn_fused.conv(x1, self.enc2[0], relu=True)
+        x3 = onednn_fused.conv(x2, self.enc3[0], relu=True)
+        y = self.up3.fused_forward(x3, x2)
+        del x3, x2
+        y = self.up2.fused_forward(y, x1)
+        del x1
+        y = self.up1.fused_forward(y, x0)
+        del x0
+        return onednn_fused.conv(y, self.prob, relu=False).squeeze(1).contiguous()
+
     def forward(self, cost: torch.Tensor) -> torch.Tensor:
         """Args: cost (B, C_in, D, H, W). Returns logits (B, D, H, W)."""
+        if onednn_fused.applies(cost, self) and self._folded():
+            return self._fused_forward(cost)
         x0 = self.enc0(cost)
         x1 = self.enc1(x0)
         x2 = self.enc2(x1)

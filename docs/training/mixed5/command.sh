@@ -1,8 +1,8 @@
 #!/bin/sh
 # Mixed run 5 (started 2026-12-15 at the end of session 4, meant to be resumed by later sessions):
 # data-parallel over 2 local processes (1 torch thread + 1 data worker each, batch 4 = 2 per rank),
-# from the session-4 shipped weights (commit db251cd), same data and recipe as mixed 4, 8,000 steps
-# (the learning rate decays from step 4,000). Resumable: re-running resumes runs/mixed5/checkpoint.pt,
+# from the session-4 shipped weights (commit db251cd), same data and recipe as mixed 4, 8,000 steps (cut to 7,000 at step 1,100 at the start of session 5 so the whole decay schedule fits in one session)
+# (the learning rate decays from step 3,500). Resumable: re-running resumes runs/mixed5/checkpoint.pt,
 # or, on a machine without runs/mixed5, the state committed beside this script.
 cd "$(dirname "$0")/../../.."
 export OMP_WAIT_POLICY=PASSIVE
@@ -14,7 +14,7 @@ if [ ! -f runs/mixed5/checkpoint.pt ] && [ -f docs/training/mixed5/checkpoint.pt
   done
 fi
 exec nice -n 5 .venv/bin/zipmvs-train --run-dir runs/mixed5 --init runs/mixed5/init.pt --processes 2 \
-  --steps 8000 --lr 3e-4 --batch-size 4 --size 384x512 --crop 128x160 --scale-range 0.7 1.0 \
+  --steps 7000 --lr 3e-4 --batch-size 4 --size 384x512 --crop 128x160 --scale-range 0.7 1.0 \
   --train-scenes 800 --val-scenes 12 --val-size 256x320 --cache-dir runs/mixed/cache \
   --middlebury ../shared/data/middlebury_eval3_q --sevenscenes ../shared/data/sevenscenes_seq --sevenscenes-val 8 \
   --mix synthetic=0.5,middlebury=0.25,sevenscenes=0.25 --bn-recalibrate 40 --validate-every 500 --checkpoint-every 50 \
