@@ -1,6 +1,7 @@
 """The fused CPU kernels (sweep, GDS GRU) against the eager ops, and where they are used."""
 from __future__ import annotations
 
+import dataclasses
 import logging
 
 import numpy as np
@@ -10,10 +11,12 @@ import torch
 from zipmvs_ros.core.frame import Frame
 from zipmvs_ros.core.pipeline import DepthEstimator
 from zipmvs_ros.model import cpu_kernels as ck
+from zipmvs_ros.model.bn_folding import fold_batchnorm
 from zipmvs_ros.model.config import ZipMVSConfig
 from zipmvs_ros.model.cost_volume import MIN_Z, group_correlation, make_geometry, warp_features
 from zipmvs_ros.model.export import DepthConfidenceNet
 from zipmvs_ros.model.inference import predict
+from zipmvs_ros.model import zipmvs as zipmvs_module
 from zipmvs_ros.model.zipmvs import ZipMVS
 
 
@@ -115,6 +118,36 @@ def test_gru_kernel_equals_eager_sampling_and_loop(kernels: ck.CpuKernels, hidde
     torch.testing.assert_close(got.t(), hid, rtol=0, atol=2e-6)
 
 
+@pytest.mark.parametrize(
+    "shape",
+    [(1, 8, 5, 13, 37), (2, 16, 3, 4, 9), (1, 8, 1, 3, 1), (1, 8, 4, 2, 2), (2, 8, 17, 23), (1, 16, 5, 1), (1, 8, 6, 11)],
+)
+@pytest.mark.parametrize("bias", [True, False])
+def test_one_channel_conv_equals_torch(kernels: ck.CpuKernels, shape: tuple[int, ...], bias: bool) -> None:
+    """2D and 3D, 8 and 16 channels, widths below, at and above the kernel's 8-voxel batches, and
+    single-pixel rows/columns/slices (only border taps)."""
+    torch.manual_seed(len(shape) * 100 + shape[-1])
+    conv = (torch.nn.Conv3d if len(shape) == 5 else torch.nn.Conv2d)(shape[1], 1, 3, padding=1, bias=bias)
+    layout = torch.channels_last_3d if len(shape) == 5 else torch.channels_last
+    x = torch.randn(shape).contiguous(memory_format=layout)
+    assert ck.one_channel_conv_applies(x, conv)
+    with torch.inference_mode():
+        expected = conv(x).squeeze(1)
+        got = ck.one_channel_conv(kernels, x, conv)
+    assert got.shape == expected.shape and got.is_contiguous()
+    torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-5)
+
+
+def test_one_channel_conv_declines_what_it_does_not_compute() -> None:
+    x = torch.randn(1, 8, 3, 6, 7).contiguous(memory_format=torch.channels_last_3d)
+    assert not ck.one_channel_conv_applies(x.contiguous(), torch.nn.Conv3d(8, 1, 3, padding=1))  # layout
+    assert not ck.one_channel_conv_applies(x, torch.nn.Conv3d(8, 2, 3, padding=1))  # two outputs
+    assert not ck.one_channel_conv_applies(x, torch.nn.Conv3d(8, 1, 3, padding=1, stride=2))
+    assert not ck.one_channel_conv_applies(x, torch.nn.Conv3d(8, 1, 5, padding=2))
+    y = torch.randn(1, 4, 6, 7).contiguous(memory_format=torch.channels_last)
+    assert not ck.one_channel_conv_applies(y, torch.nn.Conv2d(4, 1, 3, padding=1))  # 4 channels
+
+
 def test_speculator_with_kernel_gives_the_eager_speculation(kernels: ck.CpuKernels) -> None:
     torch.manual_seed(0)
     model = ZipMVS(ZipMVSConfig()).eval()
@@ -147,6 +180,29 @@ def test_network_with_kernel_gives_the_eager_depth(kernels: ck.CpuKernels) -> No
     eager = predict(model, *_inputs())
     model.use_cpu_kernels = True
     fused = predict(model, *_inputs())
+    torch.testing.assert_close(fused.depth, eager.depth, rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(fused.confidence, eager.confidence, rtol=1e-4, atol=1e-4)
+
+
+def test_folded_network_with_kernels_gives_the_folded_eager_depth(
+    kernels: ck.CpuKernels, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """What DepthEstimator runs (BatchNorm folded: the fused U-Nets, whose heads and the
+    refinement's residual then go through one_channel_conv) against the same network without
+    the kernels."""
+    torch.manual_seed(0)
+    model = fold_batchnorm(ZipMVS(ZipMVSConfig()).eval())
+    eager = predict(model, *_inputs())
+    calls = []
+
+    def counted(*args: object) -> torch.Tensor:
+        calls.append(args[0].dim())
+        return kernels.one_channel_conv(*args)
+
+    monkeypatch.setattr(zipmvs_module, "load_cpu_kernels", lambda: dataclasses.replace(kernels, one_channel_conv=counted))
+    model.use_cpu_kernels = True
+    fused = predict(model, *_inputs())
+    assert len(calls) == 4  # three U-Net heads and the refinement's residual
     torch.testing.assert_close(fused.depth, eager.depth, rtol=1e-4, atol=1e-5)
     torch.testing.assert_close(fused.confidence, eager.confidence, rtol=1e-4, atol=1e-4)
 

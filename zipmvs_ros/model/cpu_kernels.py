@@ -39,7 +39,7 @@ import torch
 LOGGER = logging.getLogger(__name__)
 
 CSRC = Path(__file__).with_name("csrc")
-SOURCES = tuple(CSRC / name for name in ("warp_correlation.cpp", "gds_gru.cpp"))
+SOURCES = tuple(CSRC / name for name in ("warp_correlation.cpp", "gds_gru.cpp", "one_channel_conv.cpp"))
 HEADERS = (CSRC / "target_clones.h",)
 LIBRARY_NAME = "zipmvs_cpu_kernels"
 # Portable flags: the build cache may be shared between machines (a container image), so no
@@ -54,6 +54,8 @@ Op = Callable[..., torch.Tensor]
 SWEEP_SUPPORTED = frozenset((c, g) for c in (8, 16, 32, 64) for g in (4, 8))
 GRU_MAX_HIDDEN = 32
 GRU_MAX_SAMPLES = 16
+# Input channels the one-output-channel convolution is compiled for.
+ONE_CHANNEL_CONV_INPUTS = frozenset((8, 16))
 
 
 @dataclass(frozen=True)
@@ -62,6 +64,7 @@ class CpuKernels:
 
     warp_group_correlation: Op
     gds_gru: Op
+    one_channel_conv: Op
 
 
 @contextlib.contextmanager
@@ -106,7 +109,8 @@ def load_cpu_kernels() -> CpuKernels | None:
                 verbose=False,
             )
         LOGGER.info("fused CPU kernels ready in %.1f s", time.perf_counter() - t0)
-        return CpuKernels(torch.ops.zipmvs.warp_group_correlation, torch.ops.zipmvs.gds_gru)
+        ops = torch.ops.zipmvs
+        return CpuKernels(ops.warp_group_correlation, ops.gds_gru, ops.one_channel_conv)
     except (ImportError, OSError, RuntimeError, subprocess.CalledProcessError) as exc:
         LOGGER.warning("fused CPU kernels not available (%s); using the eager ops", exc)
         return None
@@ -198,3 +202,41 @@ def fused_gru(
         2.0 / max(w - 1, 1),
         2.0 / max(h - 1, 1),
     )
+
+
+def one_channel_conv_applies(x: torch.Tensor, layer: torch.nn.Module) -> bool:
+    """Whether ``one_channel_conv`` computes ``layer(x)``: a 3x3(x3) conv to one channel, stride 1,
+    padding 1, on a channels-last float32 input with 8 or 16 channels."""
+    if not isinstance(layer, (torch.nn.Conv2d, torch.nn.Conv3d)) or layer.out_channels != 1 or layer.groups != 1:
+        return False
+    dims = x.dim() - 2
+    layout = torch.channels_last if dims == 2 else torch.channels_last_3d
+    return (
+        x.dtype == torch.float32
+        and x.shape[1] in ONE_CHANNEL_CONV_INPUTS
+        and x.is_contiguous(memory_format=layout)
+        and all(k == 3 for k in layer.kernel_size)
+        and all(s == 1 for s in layer.stride)
+        and all(p == 1 for p in layer.padding)
+        and all(d == 1 for d in layer.dilation)
+    )
+
+
+def one_channel_conv(kernels: CpuKernels, x: torch.Tensor, layer: torch.nn.Conv2d | torch.nn.Conv3d) -> torch.Tensor:
+    """``layer(x).squeeze(1)`` for a layer and input that ``one_channel_conv_applies`` accepts.
+
+    Args:
+        x: (B, C, H, W) channels-last or (B, C, D, H, W) channels-last-3d.
+
+    Returns:
+        (B, H, W) or (B, D, H, W), contiguous.
+    """
+    weight = layer.weight[0]  # (C, [KD,] 3, 3)
+    if x.dim() == 4:
+        rows = x.permute(0, 2, 3, 1).unsqueeze(1)  # (B, 1, H, W, C), a view
+        taps = weight.permute(1, 2, 0).unsqueeze(0)  # (1, 3, 3, C)
+    else:
+        rows = x.permute(0, 2, 3, 4, 1)
+        taps = weight.permute(1, 2, 3, 0)  # (3, 3, 3, C)
+    out = kernels.one_channel_conv(rows.contiguous(), taps.float().contiguous(), layer.bias)
+    return out[:, 0] if x.dim() == 4 else out

@@ -5,6 +5,8 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from zipmvs_ros.model import onednn_fused
+from zipmvs_ros.model.cpu_kernels import CpuKernels, one_channel_conv, one_channel_conv_applies
 from zipmvs_ros.model.layers import ConvBnReLU
 
 
@@ -23,11 +25,19 @@ class DepthRefinement(nn.Module):
         self.fuse = ConvBnReLU(16, 8)
         self.residual = nn.Conv2d(8, 1, 3, padding=1)
 
-    def forward(self, image: torch.Tensor, depth: torch.Tensor, d_min: torch.Tensor, d_max: torch.Tensor) -> torch.Tensor:
+    def forward(
+        self,
+        image: torch.Tensor,
+        depth: torch.Tensor,
+        d_min: torch.Tensor,
+        d_max: torch.Tensor,
+        kernels: CpuKernels | None = None,
+    ) -> torch.Tensor:
         """Args:
             image: (B, 3, H, W) reference image in [0, 1].
             depth: (B, 1, h, w) level-1 depth, h = ceil(H / 2).
             d_min, d_max: (B,).
+            kernels: the fused CPU kernels (inference only: the residual conv then runs there).
 
         Returns:
             (B, 1, H, W) refined depth.
@@ -39,8 +49,11 @@ class DepthRefinement(nn.Module):
         # oneDNN's 2D convolutions run markedly faster on channels-last tensors on CPU (the
         # layout then propagates through every conv below; the arithmetic is the same).
         layout = torch.channels_last if image.device.type == "cpu" else torch.contiguous_format
-        norm_in = norm.contiguous(memory_format=layout)
-        up = self.depth_up(self.depth_branch(norm_in))[:, :, :h, :w]
+        # A 1-channel map reads as contiguous in either layout (and the first conv's output would
+        # stay in the plain one): the layout is set again on its 8-channel output.
+        branch = self.depth_branch[0](norm).contiguous(memory_format=layout)
+        up = self._upsample(self.depth_branch[1](branch))[:, :, :h, :w]
+        del branch
         if up.shape[2:] != (h, w):
             up = F.interpolate(up, size=(h, w), mode="nearest")
         # fuse(cat([up, img])) computed as conv(up) + conv(img) with the two weight halves:
@@ -50,8 +63,24 @@ class DepthRefinement(nn.Module):
         del up
         # The image's channels-last copy is a temporary: gone before the peak of this sum.
         fused += F.conv2d(self.image_branch(image.contiguous(memory_format=layout)), conv.weight[:, 8:], None, padding=1)
-        res = self.residual(self.fuse[2](bn(fused)))
+        res = self._residual(self.fuse[2](bn(fused)), kernels)
         norm_up = F.interpolate(norm, scale_factor=2, mode="nearest")[:, :, :h, :w]
         if norm_up.shape[2:] != (h, w):
             norm_up = F.interpolate(norm, size=(h, w), mode="nearest")
         return ((norm_up + res) * span + lo).contiguous()
+
+    def _upsample(self, x: torch.Tensor) -> torch.Tensor:
+        """``depth_up`` (transposed conv, BN, ReLU); folded at CPU inference, one oneDNN call."""
+        deconv, bn = self.depth_up[0], self.depth_up[1]
+        if isinstance(bn, nn.Identity) and onednn_fused.applies(x, self):
+            return onednn_fused.conv_transpose(x, deconv, relu=True)
+        return self.depth_up(x)
+
+    def _residual(self, x: torch.Tensor, kernels: CpuKernels | None) -> torch.Tensor:
+        """The 8 -> 1 residual conv, (B, 8, H, W) -> (B, 1, H, W): the fused kernel where loaded
+        (oneDNN is slow with one output channel), else oneDNN or the plain layer."""
+        if kernels is not None and not torch.is_grad_enabled() and one_channel_conv_applies(x, self.residual):
+            return one_channel_conv(kernels, x, self.residual).unsqueeze(1)
+        if onednn_fused.applies(x, self):
+            return onednn_fused.conv(x, self.residual, relu=False)
+        return self.residual(x)

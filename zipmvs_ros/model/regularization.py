@@ -13,6 +13,7 @@ import torch
 from torch import nn
 
 from zipmvs_ros.model import onednn_fused
+from zipmvs_ros.model.cpu_kernels import CpuKernels, one_channel_conv, one_channel_conv_applies
 from zipmvs_ros.model.layers import Conv3d, ConvBnReLU3d, ConvTranspose3d, resize_to
 
 
@@ -65,7 +66,7 @@ class CostRegularization(nn.Module):
         decoders = (self.up3, self.up2, self.up1)
         return all(isinstance(e[1], nn.Identity) for e in encoders) and all(isinstance(u.bn, nn.Identity) for u in decoders)
 
-    def _fused_forward(self, cost: torch.Tensor) -> torch.Tensor:
+    def _fused_forward(self, cost: torch.Tensor, kernels: CpuKernels | None) -> torch.Tensor:
         """The folded network at CPU inference, every volume channels-last-3d, each conv (or
         transposed conv) with its ReLU one oneDNN call: the same function as ``forward`` (the
         decoders 3-4x faster than the per-slice path, the U-Net of level 1 at 5 x 256 x 368
@@ -83,12 +84,17 @@ class CostRegularization(nn.Module):
         del x1
         y = self.up1.fused_forward(y, x0)
         del x0
+        # The one-output-channel head: oneDNN leaves most vector lanes idle there; the fused
+        # kernel (cpu_kernels.py) is 4-5x faster where it is loaded.
+        if kernels is not None and one_channel_conv_applies(y, self.prob):
+            return one_channel_conv(kernels, y, self.prob)
         return onednn_fused.conv(y, self.prob, relu=False).squeeze(1).contiguous()
 
-    def forward(self, cost: torch.Tensor) -> torch.Tensor:
-        """Args: cost (B, C_in, D, H, W). Returns logits (B, D, H, W)."""
+    def forward(self, cost: torch.Tensor, kernels: CpuKernels | None = None) -> torch.Tensor:
+        """Args: cost (B, C_in, D, H, W); kernels: the fused CPU kernels (inference only).
+        Returns logits (B, D, H, W)."""
         if onednn_fused.applies(cost, self) and self._folded():
-            return self._fused_forward(cost)
+            return self._fused_forward(cost, kernels)
         x0 = self.enc0(cost)
         x1 = self.enc1(x0)
         x2 = self.enc2(x1)

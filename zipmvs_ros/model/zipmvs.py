@@ -240,8 +240,10 @@ class ZipMVS(nn.Module):
             return None
         return load_cpu_kernels()
 
-    def _regress(self, level: int, cost: torch.Tensor, hypotheses: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        logits = self.regularizers[str(level)](cost)
+    def _regress(
+        self, level: int, cost: torch.Tensor, hypotheses: torch.Tensor, kernels: CpuKernels | None
+    ) -> tuple[torch.Tensor, ...]:
+        logits = self.regularizers[str(level)](cost, kernels)
         prob = torch.softmax(logits, dim=1)
         depth = regress_depth(prob, hypotheses)
         conf = hypothesis_confidence(prob, hypotheses, depth, self.config.confidence_neighbours)
@@ -279,7 +281,7 @@ class ZipMVS(nn.Module):
         hyp = uniform_inverse_hypotheses(d_min, d_max, cfg.coarse_hypotheses, tuple(f3.shape[2:]))
         cost, weights = self._aggregate(3, f3, hyp, src_features, Ks, src_T_ref, None, kernels)
         src_features.release(3)
-        depth, conf, prob = self._regress(3, cost, hyp)
+        depth, conf, prob = self._regress(3, cost, hyp, kernels)
         del cost
         levels[3] = LevelOutput(depth, conf, hyp, prob)
 
@@ -296,14 +298,14 @@ class ZipMVS(nn.Module):
             hyp = hyp.sort(dim=1).values
             cost, _ = self._aggregate(level, feat, hyp, src_features, Ks, src_T_ref, weights, kernels)
             src_features.release(level)
-            depth, conf, prob = self._regress(level, cost, hyp)
+            depth, conf, prob = self._regress(level, cost, hyp, kernels)
             del cost
             levels[level] = LevelOutput(depth, conf, hyp, prob, spec, coeff, candidates, direction_prob)
 
         # Source and reference features are no longer needed: free them before the
         # full-resolution refinement, where the forward's memory peaks.
         del src_features, ref_feats, feat
-        full = self.refine(images[:, 0], depth, d_min, d_max)
+        full = self.refine(images[:, 0], depth, d_min, d_max, kernels)
         full = torch.maximum(torch.minimum(full, d_max.view(-1, 1, 1, 1)), d_min.view(-1, 1, 1, 1))
         # Output confidence: the product of the three levels' confidences. Level 3 is the only
         # stage that sees the whole depth range (3 of 48 hypotheses); at levels 2 and 1, 3 of 5
