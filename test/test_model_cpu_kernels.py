@@ -13,7 +13,7 @@ from zipmvs_ros.core.pipeline import DepthEstimator
 from zipmvs_ros.model import cpu_kernels as ck
 from zipmvs_ros.model.bn_folding import fold_batchnorm
 from zipmvs_ros.model.config import ZipMVSConfig
-from zipmvs_ros.model.cost_volume import MIN_Z, group_correlation, make_geometry, warp_features
+from zipmvs_ros.model.cost_volume import MIN_Z, ViewWeightNet, group_correlation, make_geometry, warp_features
 from zipmvs_ros.model.export import DepthConfidenceNet
 from zipmvs_ros.model.inference import predict
 from zipmvs_ros.model import zipmvs as zipmvs_module
@@ -148,6 +148,36 @@ def test_one_channel_conv_declines_what_it_does_not_compute() -> None:
     assert not ck.one_channel_conv_applies(y, torch.nn.Conv2d(4, 1, 3, padding=1))  # 4 channels
 
 
+@pytest.mark.parametrize("b, g, d, h, w", [(1, 8, 48, 6, 11), (2, 4, 3, 5, 29), (1, 16, 2, 1, 1)])
+def test_view_weight_kernel_equals_the_folded_net_and_the_group_mean(
+    kernels: ck.CpuKernels, b: int, g: int, d: int, h: int, w: int
+) -> None:
+    """Pixel counts around the kernel's 64-pixel blocks, two batch elements, trained-like BatchNorm
+    statistics folded into the convs."""
+    torch.manual_seed(g * 10 + d)
+    net = ViewWeightNet(g, (16, 8))
+    with torch.no_grad():
+        for m in net.modules():
+            if isinstance(m, torch.nn.BatchNorm2d):
+                m.running_mean.uniform_(-0.3, 0.3)
+                m.running_var.uniform_(0.5, 2.0)
+                m.weight.uniform_(0.5, 1.5)
+                m.bias.uniform_(-0.2, 0.2)
+    folded = fold_batchnorm(net)
+    convs = ck.view_weight_layers(folded)
+    assert convs is not None and ck.view_weight_layers(net.eval()) is None  # unfolded: not its layers
+    corr = torch.randn(b, g, d, h, w)
+    with torch.inference_mode():
+        expected = net.eval()(corr)
+        weight, mean = ck.fused_view_weights(kernels, corr, convs, True)
+        weight_only, none = ck.fused_view_weights(kernels, corr, convs, False)
+    assert none is None and weight.shape == (b, 1, h, w) and mean is not None
+    assert bool((expected > 0.05).any()) and bool((expected < 0.95).any())
+    torch.testing.assert_close(weight, expected, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(weight_only, weight, rtol=0, atol=0)
+    torch.testing.assert_close(mean, corr.mean(dim=1, keepdim=True), rtol=1e-5, atol=1e-6)
+
+
 def test_speculator_with_kernel_gives_the_eager_speculation(kernels: ck.CpuKernels) -> None:
     torch.manual_seed(0)
     model = ZipMVS(ZipMVSConfig()).eval()
@@ -203,6 +233,7 @@ def test_folded_network_with_kernels_gives_the_folded_eager_depth(
     model.use_cpu_kernels = True
     fused = predict(model, *_inputs())
     assert len(calls) == 4  # three U-Net heads and the refinement's residual
+    assert ck.view_weight_layers(model.view_weights) is not None  # level 3 took the view-weight kernel
     torch.testing.assert_close(fused.depth, eager.depth, rtol=1e-4, atol=1e-5)
     torch.testing.assert_close(fused.confidence, eager.confidence, rtol=1e-4, atol=1e-4)
 

@@ -39,7 +39,7 @@ import torch
 LOGGER = logging.getLogger(__name__)
 
 CSRC = Path(__file__).with_name("csrc")
-SOURCES = tuple(CSRC / name for name in ("warp_correlation.cpp", "gds_gru.cpp", "one_channel_conv.cpp"))
+SOURCES = tuple(CSRC / name for name in ("warp_correlation.cpp", "gds_gru.cpp", "one_channel_conv.cpp", "view_weights.cpp"))
 HEADERS = (CSRC / "target_clones.h",)
 LIBRARY_NAME = "zipmvs_cpu_kernels"
 # Portable flags: the build cache may be shared between machines (a container image), so no
@@ -54,6 +54,8 @@ Op = Callable[..., torch.Tensor]
 SWEEP_SUPPORTED = frozenset((c, g) for c in (8, 16, 32, 64) for g in (4, 8))
 GRU_MAX_HIDDEN = 32
 GRU_MAX_SAMPLES = 16
+VIEW_WEIGHT_MAX_GROUPS = 16
+VIEW_WEIGHT_MAX_HIDDEN = 32
 # Input channels the one-output-channel convolution is compiled for.
 ONE_CHANNEL_CONV_INPUTS = frozenset((8, 16))
 
@@ -65,6 +67,7 @@ class CpuKernels:
     warp_group_correlation: Op
     gds_gru: Op
     one_channel_conv: Op
+    view_weights: Op
 
 
 @contextlib.contextmanager
@@ -110,7 +113,7 @@ def load_cpu_kernels() -> CpuKernels | None:
             )
         LOGGER.info("fused CPU kernels ready in %.1f s", time.perf_counter() - t0)
         ops = torch.ops.zipmvs
-        return CpuKernels(ops.warp_group_correlation, ops.gds_gru, ops.one_channel_conv)
+        return CpuKernels(ops.warp_group_correlation, ops.gds_gru, ops.one_channel_conv, ops.view_weights)
     except (ImportError, OSError, RuntimeError, subprocess.CalledProcessError) as exc:
         LOGGER.warning("fused CPU kernels not available (%s); using the eager ops", exc)
         return None
@@ -240,3 +243,49 @@ def one_channel_conv(kernels: CpuKernels, x: torch.Tensor, layer: torch.nn.Conv2
         taps = weight.permute(1, 2, 3, 0)  # (3, 3, 3, C)
     out = kernels.one_channel_conv(rows.contiguous(), taps.float().contiguous(), layer.bias)
     return out[:, 0] if x.dim() == 4 else out
+
+
+def view_weight_layers(net: torch.nn.Module) -> tuple[torch.nn.Conv2d, torch.nn.Conv2d, torch.nn.Conv2d] | None:
+    """The three 1x1 convs of a BatchNorm-folded ``ViewWeightNet`` (conv, Identity, ReLU, conv,
+    Identity, ReLU, conv), or None when its layers are not that (not folded, other shapes)."""
+    layers = list(getattr(net, "net", []))
+    kinds = (torch.nn.Conv2d, torch.nn.Identity, torch.nn.ReLU) * 2 + (torch.nn.Conv2d,)
+    if len(layers) != len(kinds) or not all(isinstance(m, k) for m, k in zip(layers, kinds)):
+        return None
+    convs = (layers[0], layers[3], layers[6])
+    if any(c.bias is None or c.kernel_size != (1, 1) for c in convs) or convs[2].out_channels != 1:
+        return None
+    if convs[0].in_channels > VIEW_WEIGHT_MAX_GROUPS or max(convs[0].out_channels, convs[1].out_channels) > VIEW_WEIGHT_MAX_HIDDEN:
+        return None
+    return convs
+
+
+def fused_view_weights(
+    kernels: CpuKernels,
+    correlation: torch.Tensor,
+    convs: tuple[torch.nn.Conv2d, torch.nn.Conv2d, torch.nn.Conv2d],
+    want_mean: bool,
+) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """``ViewWeightNet(correlation)`` and ``correlation.mean(dim=1, keepdim=True)`` in one pass.
+
+    Args:
+        correlation: (B, G, D, H, W) one source's group correlation.
+        convs: from ``view_weight_layers``.
+        want_mean: also return the group mean.
+
+    Returns:
+        weight (B, 1, H, W) in (0, 1); mean (B, 1, D, H, W) or None.
+    """
+    b, g, d, h, w = correlation.shape
+    c1, c2, c3 = convs
+    weight, mean = kernels.view_weights(
+        correlation.float().reshape(b, g, d, h * w).contiguous(),
+        c1.weight[:, :, 0, 0].contiguous(),
+        c1.bias.contiguous(),
+        c2.weight[:, :, 0, 0].contiguous(),
+        c2.bias.contiguous(),
+        c3.weight.reshape(-1).contiguous(),
+        float(c3.bias),
+        want_mean,
+    )
+    return weight.view(b, 1, h, w), (mean.view(b, 1, d, h, w) if want_mean else None)

@@ -29,9 +29,13 @@ class FeaturePyramid(nn.Module):
         self.out2 = nn.Conv2d(c3, c2, 1, bias=False)
         self.out1 = nn.Conv2d(c3, c1, 1, bias=False)
 
-    def forward(self, image: torch.Tensor) -> dict[int, torch.Tensor]:
-        """Args: image (B, 3, H, W) in [0, 1]. Returns {1: (B,C1,H/2,W/2), 2: (B,C2,H/4,W/4),
-        3: (B,C3,H/8,W/8)} (sizes rounded up for odd inputs).
+    def forward(self, image: torch.Tensor, channels_last: bool = False) -> dict[int, torch.Tensor]:
+        """Args: image (B, 3, H, W) in [0, 1]; channels_last: return the features channels-last
+        (what the fused CPU sweep reads; on CPU they are computed that way, so this saves two
+        layout copies per feature), else contiguous.
+
+        Returns {1: (B,C1,H/2,W/2), 2: (B,C2,H/4,W/4), 3: (B,C3,H/8,W/8)} (sizes rounded up for
+        odd inputs).
 
         The top-down path is computed factored (same function, training included): the summed
         64-channel maps are only ever read through the 1x1 output convs, and a 1x1 conv commutes
@@ -64,7 +68,8 @@ class FeaturePyramid(nn.Module):
         feat1 = F.interpolate(mid[:, c2:], size=x1.shape[2:], mode="bilinear", align_corners=False)
         feat1 = feat1 + F.conv2d(x1, lat1_w, lat1_b)
         feats = {3: feat3, 2: mid[:, :c2], 1: feat1}
-        return {lvl: f.contiguous() for lvl, f in feats.items()}
+        layout = torch.channels_last if channels_last else torch.contiguous_format
+        return {lvl: f.contiguous(memory_format=layout) for lvl, f in feats.items()}
 
 
 def _composed_1x1(w_out: torch.Tensor, lateral: nn.Conv2d) -> tuple[torch.Tensor, torch.Tensor]:

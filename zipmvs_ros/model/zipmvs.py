@@ -30,31 +30,40 @@ from zipmvs_ros.model.hypotheses import DifferentiableDepthRange, uniform_invers
 from zipmvs_ros.model.refine import DepthRefinement
 from zipmvs_ros.model.regression import hypothesis_confidence, regress_depth
 from zipmvs_ros.model.regularization import CostRegularization
-from zipmvs_ros.model.cpu_kernels import SWEEP_SUPPORTED, CpuKernels, fused_group_correlation, load_cpu_kernels
+from zipmvs_ros.model.cpu_kernels import (
+    SWEEP_SUPPORTED,
+    CpuKernels,
+    fused_group_correlation,
+    fused_view_weights,
+    load_cpu_kernels,
+    view_weight_layers,
+)
 
 class SourceFeatures:
     """Source-view pyramid features per the config's ``source_features`` mode.
 
     ``get(i, level)`` returns source i's feature at ``level``; ``release(level)`` drops what is
     kept for a level that is done (the coarse levels are finished before the finest starts).
+    ``channels_last``: the pyramid's layout (``FeaturePyramid.forward``).
     """
 
-    def __init__(self, fpn: nn.Module, images: torch.Tensor, mode: str) -> None:
+    def __init__(self, fpn: nn.Module, images: torch.Tensor, mode: str, channels_last: bool = False) -> None:
         self._fpn = fpn
+        self._channels_last = channels_last
         self._images = images
         self._device = images.device
         self._mode = "cache" if mode == "offload" and images.device.type == "cpu" else mode
         self._kept: list[dict[int, torch.Tensor]] = []
         if self._mode in ("cache", "offload"):
             for i in range(images.shape[1] - 1):
-                feats = fpn(images[:, i + 1])
+                feats = fpn(images[:, i + 1], channels_last)
                 if self._mode == "offload":
                     feats = {lvl: f.to("cpu", non_blocking=True) for lvl, f in feats.items()}
                 self._kept.append(feats)
 
     def get(self, i: int, level: int) -> torch.Tensor:
         if self._mode == "recompute":
-            return self._fpn(self._images[:, i + 1])[level]
+            return self._fpn(self._images[:, i + 1], self._channels_last)[level]
         return self._kept[i][level].to(self._device, non_blocking=True)
 
     def release(self, level: int) -> None:
@@ -186,6 +195,7 @@ class ZipMVS(nn.Module):
             kernels = None
         # Where only the group mean is needed (view weights given), the kernel averages the groups.
         reduce_in_kernel = kernels is not None and view_weights is not None and cfg.group_reduction == "mean"
+        weight_layers = view_weight_layers(self.view_weights) if kernels is not None and view_weights is None else None
         # The fused kernel writes G channels per hypothesis, the eager warp C.
         step = chunk_size(groups if kernels is not None else ref_feature.shape[1], (h, w), b, cfg.warp_chunk_mb)
         weighted_sum: torch.Tensor | None = None
@@ -206,10 +216,17 @@ class ZipMVS(nn.Module):
                     warped = warp_features(src, geom, hyp)
                     corr = group_correlation(ref_feature, warped, groups)
                     del warped
+                group_mean = cfg.group_reduction == "mean" and not reduce_in_kernel
                 if view_weights is None:
-                    wpart = self.view_weights(corr)
+                    if weight_layers is not None:
+                        # View weight and group mean from the kernel, in one pass over the volume.
+                        wpart, mean = fused_view_weights(kernels, corr, weight_layers, group_mean)
+                        if mean is not None:
+                            corr, group_mean = mean, False
+                    else:
+                        wpart = self.view_weights(corr)
                     weight = wpart if weight is None else torch.maximum(weight, wpart)
-                if cfg.group_reduction == "mean" and not reduce_in_kernel:
+                if group_mean:
                     corr = corr.mean(dim=1, keepdim=True)
                 parts.append(corr)
                 del corr
@@ -272,8 +289,10 @@ class ZipMVS(nn.Module):
         Ks = intrinsics.float()
 
         kernels = self._cpu_kernels(images)
-        ref_feats = self.fpn(images[:, 0])
-        src_features = SourceFeatures(self.fpn, images, cfg.source_features)
+        # The fused sweep reads channels-last features: keep the pyramid's own layout for it.
+        channels_last = kernels is not None
+        ref_feats = self.fpn(images[:, 0], channels_last)
+        src_features = SourceFeatures(self.fpn, images, cfg.source_features, channels_last)
         levels: dict[int, LevelOutput] = {}
 
         # Level 3: uniform inverse-depth sweep; view weights computed here and reused below.
