@@ -232,7 +232,7 @@ def test_folded_network_with_kernels_gives_the_folded_eager_depth(
     monkeypatch.setattr(zipmvs_module, "load_cpu_kernels", lambda: dataclasses.replace(kernels, one_channel_conv=counted))
     model.use_cpu_kernels = True
     fused = predict(model, *_inputs())
-    assert len(calls) == 4  # three U-Net heads and the refinement's residual
+    assert len(calls) == 6  # three U-Net heads, two ARNet heads and the refinement's residual
     assert ck.view_weight_layers(model.view_weights) is not None  # level 3 took the view-weight kernel
     torch.testing.assert_close(fused.depth, eager.depth, rtol=1e-4, atol=1e-5)
     torch.testing.assert_close(fused.confidence, eager.confidence, rtol=1e-4, atol=1e-4)

@@ -7,6 +7,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from zipmvs_ros.model.cpu_kernels import CpuKernels, one_channel_conv, one_channel_conv_applies
 from zipmvs_ros.model.layers import ConvBnReLU
 
 
@@ -57,8 +58,20 @@ class ARNet(nn.Module):
         nn.init.zeros_(self.head.weight)
         nn.init.constant_(self.head.bias, 1.0)
 
-    def forward(self, confidence: torch.Tensor) -> torch.Tensor:
-        return self.head(self.body(confidence)).clamp(self.zeta_min, self.zeta_max)
+    def forward(self, confidence: torch.Tensor, kernels: CpuKernels | None = None) -> torch.Tensor:
+        """Args: confidence (B, 1, H, W); kernels: the fused CPU kernels (inference only).
+        Returns A (B, 1, H, W)."""
+        if confidence.device.type != "cpu" or torch.is_grad_enabled():
+            return self.head(self.body(confidence)).clamp(self.zeta_min, self.zeta_max)
+        # CPU inference: a 1-channel map reads as contiguous in either layout and the first
+        # conv's output would stay NCHW; the 8- and 16-channel convs are faster channels-last.
+        x = self.body[0](confidence).contiguous(memory_format=torch.channels_last)
+        x = self.body[2](self.body[1](x))
+        if kernels is not None and one_channel_conv_applies(x, self.head):
+            out = one_channel_conv(kernels, x, self.head).unsqueeze(1)
+        else:
+            out = self.head(x).contiguous()
+        return out.clamp(self.zeta_min, self.zeta_max)
 
 
 class DifferentiableDepthRange(nn.Module):
@@ -87,17 +100,19 @@ class DifferentiableDepthRange(nn.Module):
         confidence_up: torch.Tensor,
         d_min: torch.Tensor,
         d_max: torch.Tensor,
+        kernels: CpuKernels | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Args:
             depth_up: (B, 1, H, W) previous-level depth, bilinearly upsampled to this level.
             confidence_up: (B, 1, H, W) previous-level confidence, upsampled.
             d_min, d_max: (B,).
+            kernels: the fused CPU kernels (inference only; ARNet's head runs there).
 
         Returns:
             hypotheses (B, n, H, W) depths, and the coefficient map A (B, 1, H, W).
         """
         if self.spacing == "adaptive":
-            coeff, theta = self.arnet(confidence_up), self.theta
+            coeff, theta = self.arnet(confidence_up, kernels), self.theta
         else:
             coeff, theta = torch.ones_like(confidence_up), torch.tensor(self.theta_init, dtype=depth_up.dtype)
         inv_near = _bcast(1.0 / d_min, 4)

@@ -309,7 +309,7 @@ class ZipMVS(nn.Module):
             size = tuple(feat.shape[2:])
             depth_up = F.interpolate(depth, size=size, mode="bilinear", align_corners=False)
             conf_up = F.interpolate(conf, size=size, mode="bilinear", align_corners=False)
-            hyp, coeff = self.ddr[str(level)](depth_up, conf_up, d_min, d_max)
+            hyp, coeff = self.ddr[str(level)](depth_up, conf_up, d_min, d_max, kernels)
             spec = candidates = direction_prob = None
             if cfg.use_gds:
                 spec, candidates, direction_prob = self.gds[str(level)](feat, depth_up, d_min, d_max, kernels)
