@@ -10,8 +10,13 @@
   instead of ~20 passes over (rows, pixels) matrices plus the eager grid / grid_sample /
   re-layout passes (exp by a polynomial with ~2e-7 relative error instead of torch's; the test
   bounds the effect on the speculative depth). The hidden state comes back pixel-major.
+- ``one_channel_conv`` (csrc/one_channel_conv.cpp): a 3x3(x3) conv to a single output channel
+  on a channels-last input (the U-Net probability heads, ARNet's head, the refinement's
+  residual), where oneDNN leaves most vector lanes idle.
+- ``view_weights`` (csrc/view_weights.cpp): the folded ViewWeightNet (1x1 MLP, max over depth,
+  sigmoid) and the group mean of one source's level-3 correlation volume in one pass.
 
-Neither has a backward: training keeps the eager path, and the network uses the kernels only
+None has a backward: training keeps the eager path, and the network uses the kernels only
 where autograd is off (``ZipMVS.use_cpu_kernels``, set by ``DepthEstimator``).
 
 They are compiled together on first use with torch's C++ extension builder (gcc and ninja; about
