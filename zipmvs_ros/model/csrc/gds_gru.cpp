@@ -27,7 +27,7 @@
 
 namespace {
 
-constexpr int kBlock = 64;
+constexpr int kBlock = 128;
 constexpr int kMaxHidden = 32;
 constexpr int kMaxSteps = 16;
 
