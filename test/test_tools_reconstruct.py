@@ -72,7 +72,8 @@ def _check_common(out: Path, frames: list[Frame], d_range: tuple[float, float], 
         else:
             assert v["peak_mb"] is None
     # A plumbing check, not an accuracy figure: at 64x80 (level 3 is 8x10) this scene is hard for
-    # every checkpoint. Measured 0.48 with the session-4 weights (session 3: 0.42; interim: 0.34);
+    # every checkpoint. Measured 0.44-0.45 with the session-5 weights (session 4: 0.48; session 3:
+    # 0.42; interim: 0.34);
     # the best constant depth scores 0.55 here, and any working pipeline must beat it.
     assert float(np.median(rel_errors)) < 0.53
     ply = PlyData.read(str(out / "fused.ply"))
