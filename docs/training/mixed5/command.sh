@@ -1,5 +1,5 @@
 #!/bin/sh
-# Mixed run 5 (started 2026-12-15 at the end of session 4, meant to be resumed by later sessions):
+# Mixed run 5 (started 2026-12-15 at the end of session 4, resumed and finished by session 5 at 16:03):
 # data-parallel over 2 local processes (1 torch thread + 1 data worker each, batch 4 = 2 per rank),
 # from the session-4 shipped weights (commit db251cd), same data and recipe as mixed 4, 8,000 steps (cut to 7,000 at step 1,100 at the start of session 5 so the whole decay schedule fits in one session)
 # (the learning rate decays from step 3,500). Resumable: re-running resumes runs/mixed5/checkpoint.pt,
