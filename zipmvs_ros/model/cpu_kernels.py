@@ -41,6 +41,8 @@ from pathlib import Path
 
 import torch
 
+from zipmvs_ros.model import onednn_fused
+
 LOGGER = logging.getLogger(__name__)
 
 CSRC = Path(__file__).with_name("csrc")
@@ -249,6 +251,23 @@ def one_channel_conv(kernels: CpuKernels, x: torch.Tensor, layer: torch.nn.Conv2
     out = kernels.one_channel_conv(rows.contiguous(), taps.float().contiguous(), layer.bias)
     return out[:, 0] if x.dim() == 4 else out
 
+
+def one_output_conv(kernels: CpuKernels | None, x: torch.Tensor, layer: torch.nn.Conv2d | torch.nn.Conv3d) -> torch.Tensor:
+    """``layer(x)`` for a one-output-channel conv at inference: the ``one_channel_conv`` kernel
+    where it applies (loaded, autograd off, a shape it accepts), else oneDNN (CPU fp32 eval), else
+    the layer itself.
+
+    Args:
+        x: (B, C, H, W) or (B, C, D, H, W).
+
+    Returns:
+        (B, 1, H, W) or (B, 1, D, H, W).
+    """
+    if kernels is not None and not torch.is_grad_enabled() and one_channel_conv_applies(x, layer):
+        return one_channel_conv(kernels, x, layer).unsqueeze(1)
+    if onednn_fused.applies(x, layer):
+        return onednn_fused.conv(x, layer, relu=False)
+    return layer(x)
 
 def view_weight_layers(net: torch.nn.Module) -> tuple[torch.nn.Conv2d, torch.nn.Conv2d, torch.nn.Conv2d] | None:
     """The three 1x1 convs of a BatchNorm-folded ``ViewWeightNet`` (conv, Identity, ReLU, conv,

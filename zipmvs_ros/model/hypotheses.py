@@ -7,7 +7,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from zipmvs_ros.model.cpu_kernels import CpuKernels, one_channel_conv, one_channel_conv_applies
+from zipmvs_ros.model.cpu_kernels import CpuKernels, one_output_conv
 from zipmvs_ros.model.layers import ConvBnReLU
 
 
@@ -67,11 +67,7 @@ class ARNet(nn.Module):
         # conv's output would stay NCHW; the 8- and 16-channel convs are faster channels-last.
         x = self.body[0](confidence).contiguous(memory_format=torch.channels_last)
         x = self.body[2](self.body[1](x))
-        if kernels is not None and one_channel_conv_applies(x, self.head):
-            out = one_channel_conv(kernels, x, self.head).unsqueeze(1)
-        else:
-            out = self.head(x).contiguous()
-        return out.clamp(self.zeta_min, self.zeta_max)
+        return one_output_conv(kernels, x, self.head).contiguous().clamp(self.zeta_min, self.zeta_max)
 
 
 class DifferentiableDepthRange(nn.Module):

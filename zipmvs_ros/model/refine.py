@@ -6,7 +6,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from zipmvs_ros.model import onednn_fused
-from zipmvs_ros.model.cpu_kernels import CpuKernels, one_channel_conv, one_channel_conv_applies
+from zipmvs_ros.model.cpu_kernels import CpuKernels, one_output_conv
 from zipmvs_ros.model.layers import ConvBnReLU
 
 
@@ -63,7 +63,8 @@ class DepthRefinement(nn.Module):
         del up
         # The image's channels-last copy is a temporary: gone before the peak of this sum.
         fused += F.conv2d(self.image_branch(image.contiguous(memory_format=layout)), conv.weight[:, 8:], None, padding=1)
-        res = self._residual(self.fuse[2](bn(fused)), kernels)
+        # The 8 -> 1 residual conv: the fused kernel where loaded (oneDNN is slow with one output).
+        res = one_output_conv(kernels, self.fuse[2](bn(fused)), self.residual)
         norm_up = F.interpolate(norm, scale_factor=2, mode="nearest")[:, :, :h, :w]
         if norm_up.shape[2:] != (h, w):
             norm_up = F.interpolate(norm, size=(h, w), mode="nearest")
@@ -75,12 +76,3 @@ class DepthRefinement(nn.Module):
         if isinstance(bn, nn.Identity) and onednn_fused.applies(x, self):
             return onednn_fused.conv_transpose(x, deconv, relu=True)
         return self.depth_up(x)
-
-    def _residual(self, x: torch.Tensor, kernels: CpuKernels | None) -> torch.Tensor:
-        """The 8 -> 1 residual conv, (B, 8, H, W) -> (B, 1, H, W): the fused kernel where loaded
-        (oneDNN is slow with one output channel), else oneDNN or the plain layer."""
-        if kernels is not None and not torch.is_grad_enabled() and one_channel_conv_applies(x, self.residual):
-            return one_channel_conv(kernels, x, self.residual).unsqueeze(1)
-        if onednn_fused.applies(x, self):
-            return onednn_fused.conv(x, self.residual, relu=False)
-        return self.residual(x)

@@ -13,7 +13,7 @@ import torch
 from torch import nn
 
 from zipmvs_ros.model import onednn_fused
-from zipmvs_ros.model.cpu_kernels import CpuKernels, one_channel_conv, one_channel_conv_applies
+from zipmvs_ros.model.cpu_kernels import CpuKernels, one_output_conv
 from zipmvs_ros.model.layers import Conv3d, ConvBnReLU3d, ConvTranspose3d, resize_to
 
 
@@ -86,9 +86,7 @@ class CostRegularization(nn.Module):
         del x0
         # The one-output-channel head: oneDNN leaves most vector lanes idle there; the fused
         # kernel (cpu_kernels.py) is 4-5x faster where it is loaded.
-        if kernels is not None and one_channel_conv_applies(y, self.prob):
-            return one_channel_conv(kernels, y, self.prob)
-        return onednn_fused.conv(y, self.prob, relu=False).squeeze(1).contiguous()
+        return one_output_conv(kernels, y, self.prob).squeeze(1).contiguous()
 
     def forward(self, cost: torch.Tensor, kernels: CpuKernels | None = None) -> torch.Tensor:
         """Args: cost (B, C_in, D, H, W); kernels: the fused CPU kernels (inference only).

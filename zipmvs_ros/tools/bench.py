@@ -54,12 +54,12 @@ LOG = logging.getLogger("zipmvs.bench")
 # "torch" is what DepthEstimator runs (the fused CPU kernels on the CPU in fp32); "torch-eager"
 # the same network with standard ops only, to see what the kernels are worth on this machine.
 BENCH_BACKENDS = (*BACKENDS, "torch-eager")
+DEFAULT_SIZES = "256x320,512x640,1152x1600,1200x1600"
 
 
 def _runtime(backend: str) -> str:
     """The DepthEstimator backend (and memory calibration) a bench backend runs on."""
     return "torch" if backend == "torch-eager" else backend
-DEFAULT_SIZES = "256x320,512x640,1152x1600,1200x1600"
 
 
 def parse_sizes(text: str) -> list[tuple[int, int]]:
