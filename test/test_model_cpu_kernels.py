@@ -148,6 +148,58 @@ def test_one_channel_conv_declines_what_it_does_not_compute() -> None:
     assert not ck.one_channel_conv_applies(y, torch.nn.Conv2d(4, 1, 3, padding=1))  # 4 channels
 
 
+@pytest.mark.parametrize(
+    "shape", [(1, 1, 5, 13, 37), (2, 1, 3, 4, 16), (1, 1, 1, 3, 1), (1, 1, 4, 2, 17), (2, 1, 17, 33), (1, 1, 5, 1), (1, 1, 6, 50)]
+)
+@pytest.mark.parametrize("c_out, relu", [(8, True), (16, True), (8, False)])
+def test_one_input_conv_equals_torch(kernels: ck.CpuKernels, shape: tuple[int, ...], c_out: int, relu: bool) -> None:
+    """2D and 3D, 8 and 16 outputs, widths below, at and around the kernel's 16-voxel chunks
+    (the borders take the padded path), single-pixel rows/columns/slices."""
+    torch.manual_seed(len(shape) * 100 + shape[-1] + c_out)
+    conv = (torch.nn.Conv3d if len(shape) == 5 else torch.nn.Conv2d)(1, c_out, 3, padding=1)
+    x = torch.randn(shape)
+    assert ck.one_input_conv_applies(x, conv)
+    with torch.inference_mode():
+        expected = conv(x)
+        expected = torch.relu(expected) if relu else expected
+        got = ck.one_input_conv(kernels, x, conv, relu)
+    layout = torch.channels_last_3d if len(shape) == 5 else torch.channels_last
+    assert got.shape == expected.shape and got.is_contiguous(memory_format=layout)
+    torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-5)
+
+
+def test_one_input_conv_declines_what_it_does_not_compute() -> None:
+    x = torch.randn(1, 1, 3, 6, 7)
+    assert ck.one_input_conv_applies(x, torch.nn.Conv3d(1, 8, 3, padding=1))
+    assert not ck.one_input_conv_applies(x, torch.nn.Conv3d(1, 4, 3, padding=1))  # 4 outputs
+    assert not ck.one_input_conv_applies(x, torch.nn.Conv3d(1, 8, 3, padding=1, stride=2))
+    assert not ck.one_input_conv_applies(x, torch.nn.Conv3d(1, 8, 5, padding=2))
+    assert not ck.one_input_conv_applies(x.double(), torch.nn.Conv3d(1, 8, 3, padding=1).double())
+    y = torch.randn(1, 2, 6, 7)
+    assert not ck.one_input_conv_applies(y, torch.nn.Conv2d(2, 8, 3, padding=1))  # 2 inputs
+
+
+def test_one_input_block_folds_only_what_it_may(kernels: ck.CpuKernels) -> None:
+    """An unfolded block (BatchNorm still there) keeps its own forward; a folded one takes the
+    kernel; both come back channels-last with the block's values."""
+    from zipmvs_ros.model.layers import ConvBnReLU
+
+    torch.manual_seed(3)
+    block = ConvBnReLU(1, 8).eval()
+    block[1].running_mean.uniform_(-0.5, 0.5)
+    block[1].running_var.uniform_(0.5, 2.0)
+    x = torch.randn(2, 1, 9, 21)
+    with torch.inference_mode():
+        expected = block(x)
+        unfolded = ck.one_input_block(kernels, x, block)
+        folded_block = fold_batchnorm(block)
+        folded = ck.one_input_block(kernels, x, folded_block)
+        without = ck.one_input_block(None, x, folded_block)
+    for got in (unfolded, folded, without):
+        assert got.is_contiguous(memory_format=torch.channels_last)
+        torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-5)
+
+
 @pytest.mark.parametrize("b, g, d, h, w", [(1, 8, 48, 6, 11), (2, 4, 3, 5, 29), (1, 16, 2, 1, 1)])
 def test_view_weight_kernel_equals_the_folded_net_and_the_group_mean(
     kernels: ck.CpuKernels, b: int, g: int, d: int, h: int, w: int
@@ -218,21 +270,31 @@ def test_folded_network_with_kernels_gives_the_folded_eager_depth(
     kernels: ck.CpuKernels, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """What DepthEstimator runs (BatchNorm folded: the fused U-Nets, whose heads and the
-    refinement's residual then go through one_channel_conv) against the same network without
-    the kernels."""
+    refinement's residual then go through one_channel_conv, and whose first layers, ARNet's and
+    the refinement depth branch's through one_input_conv) against the same network without the
+    kernels."""
     torch.manual_seed(0)
     model = fold_batchnorm(ZipMVS(ZipMVSConfig()).eval())
     eager = predict(model, *_inputs())
-    calls = []
+    calls: list[int] = []
+    first_layers: list[int] = []
 
     def counted(*args: object) -> torch.Tensor:
         calls.append(args[0].dim())
         return kernels.one_channel_conv(*args)
 
-    monkeypatch.setattr(zipmvs_module, "load_cpu_kernels", lambda: dataclasses.replace(kernels, one_channel_conv=counted))
+    def counted_first(*args: object) -> torch.Tensor:
+        first_layers.append(args[0].shape[1])
+        return kernels.one_input_conv(*args)
+
+    replaced = dataclasses.replace(kernels, one_channel_conv=counted, one_input_conv=counted_first)
+    monkeypatch.setattr(zipmvs_module, "load_cpu_kernels", lambda: replaced)
     model.use_cpu_kernels = True
     fused = predict(model, *_inputs())
     assert len(calls) == 6  # three U-Net heads, two ARNet heads and the refinement's residual
+    # Three U-Net first layers (48, 5, 5 hypotheses), two ARNet first layers and the refinement's
+    # depth branch (D = 1).
+    assert sorted(first_layers) == [1, 1, 1, 5, 5, 48]
     assert ck.view_weight_layers(model.view_weights) is not None  # level 3 took the view-weight kernel
     torch.testing.assert_close(fused.depth, eager.depth, rtol=1e-4, atol=1e-5)
     torch.testing.assert_close(fused.confidence, eager.confidence, rtol=1e-4, atol=1e-4)

@@ -13,6 +13,9 @@
 - ``one_channel_conv`` (csrc/one_channel_conv.cpp): a 3x3(x3) conv to a single output channel
   on a channels-last input (the U-Net probability heads, ARNet's head, the refinement's
   residual), where oneDNN leaves most vector lanes idle.
+- ``one_input_conv`` (csrc/one_input_conv.cpp): a 3x3(x3) conv + ReLU from a single input
+  channel to 8 or 16, written channels-last (the first layer of each U-Net, of ARNet and of the
+  refinement's depth branch), where oneDNN has nothing to vectorise over.
 - ``view_weights`` (csrc/view_weights.cpp): the folded ViewWeightNet (1x1 MLP, max over depth,
   sigmoid) and the group mean of one source's level-3 correlation volume in one pass.
 
@@ -46,8 +49,11 @@ from zipmvs_ros.model import onednn_fused
 LOGGER = logging.getLogger(__name__)
 
 CSRC = Path(__file__).with_name("csrc")
-SOURCES = tuple(CSRC / name for name in ("warp_correlation.cpp", "gds_gru.cpp", "one_channel_conv.cpp", "view_weights.cpp"))
-HEADERS = (CSRC / "target_clones.h",)
+SOURCES = tuple(
+    CSRC / name
+    for name in ("warp_correlation.cpp", "gds_gru.cpp", "one_channel_conv.cpp", "one_input_conv.cpp", "view_weights.cpp")
+)
+HEADERS = (CSRC / "target_clones.h", CSRC / "conv_rows.h")
 LIBRARY_NAME = "zipmvs_cpu_kernels"
 # Portable flags: the build cache may be shared between machines (a container image), so no
 # -march=native (the GRU kernel carries its own AVX-512 / AVX2 clones, picked at load time).
@@ -65,6 +71,8 @@ VIEW_WEIGHT_MAX_GROUPS = 16
 VIEW_WEIGHT_MAX_HIDDEN = 32
 # Input channels the one-output-channel convolution is compiled for.
 ONE_CHANNEL_CONV_INPUTS = frozenset((8, 16))
+# Output channels the one-input-channel convolution is compiled for.
+ONE_INPUT_CONV_OUTPUTS = frozenset((8, 16))
 
 
 @dataclass(frozen=True)
@@ -74,6 +82,7 @@ class CpuKernels:
     warp_group_correlation: Op
     gds_gru: Op
     one_channel_conv: Op
+    one_input_conv: Op
     view_weights: Op
 
 
@@ -120,7 +129,7 @@ def load_cpu_kernels() -> CpuKernels | None:
             )
         LOGGER.info("fused CPU kernels ready in %.1f s", time.perf_counter() - t0)
         ops = torch.ops.zipmvs
-        return CpuKernels(ops.warp_group_correlation, ops.gds_gru, ops.one_channel_conv, ops.view_weights)
+        return CpuKernels(ops.warp_group_correlation, ops.gds_gru, ops.one_channel_conv, ops.one_input_conv, ops.view_weights)
     except (ImportError, OSError, RuntimeError, subprocess.CalledProcessError) as exc:
         LOGGER.warning("fused CPU kernels not available (%s); using the eager ops", exc)
         return None
@@ -268,6 +277,65 @@ def one_output_conv(kernels: CpuKernels | None, x: torch.Tensor, layer: torch.nn
     if onednn_fused.applies(x, layer):
         return onednn_fused.conv(x, layer, relu=False)
     return layer(x)
+
+def one_input_conv_applies(x: torch.Tensor, layer: torch.nn.Module) -> bool:
+    """Whether ``one_input_conv`` computes ``layer(x)``: a 3x3(x3) conv from one channel to 8 or
+    16, stride 1, padding 1, on a float32 input."""
+    if not isinstance(layer, (torch.nn.Conv2d, torch.nn.Conv3d)) or layer.in_channels != 1 or layer.groups != 1:
+        return False
+    return (
+        x.dtype == torch.float32
+        and x.device.type == "cpu"
+        and x.shape[1] == 1
+        and layer.out_channels in ONE_INPUT_CONV_OUTPUTS
+        and all(k == 3 for k in layer.kernel_size)
+        and all(s == 1 for s in layer.stride)
+        and all(p == 1 for p in layer.padding)
+        and all(d == 1 for d in layer.dilation)
+    )
+
+
+def one_input_conv(kernels: CpuKernels, x: torch.Tensor, layer: torch.nn.Conv2d | torch.nn.Conv3d, relu: bool) -> torch.Tensor:
+    """``layer(x)`` (ReLU'd with ``relu``) for a layer and input that ``one_input_conv_applies``
+    accepts.
+
+    Args:
+        x: (B, 1, H, W) or (B, 1, D, H, W).
+
+    Returns:
+        (B, C_out, H, W) channels-last or (B, C_out, D, H, W) channels-last-3d.
+    """
+    b = x.shape[0]
+    volume = x.reshape(b, 1 if x.dim() == 4 else x.shape[2], x.shape[-2], x.shape[-1])  # (B, D, H, W)
+    weight = layer.weight[:, 0]  # (C_out, [KD,] 3, 3)
+    taps = weight.unsqueeze(1) if x.dim() == 4 else weight  # (C_out, KD, 3, 3)
+    out = kernels.one_input_conv(volume.contiguous(), taps.permute(1, 2, 3, 0).float().contiguous(), layer.bias, relu)
+    return out[:, 0].permute(0, 3, 1, 2) if x.dim() == 4 else out.permute(0, 4, 1, 2, 3)
+
+
+def one_input_block(kernels: CpuKernels | None, x: torch.Tensor, block: torch.nn.Sequential) -> torch.Tensor:
+    """A Conv-BN-ReLU block (``ConvBnReLU`` / ``ConvBnReLU3d``) on a one-channel input, the output
+    channels-last on the CPU: the ``one_input_conv`` kernel where it applies (loaded, autograd
+    off, the BatchNorm folded), else the block itself (oneDNN's fused call when folded).
+
+    Args:
+        x: (B, 1, H, W) or (B, 1, D, H, W).
+
+    Returns:
+        (B, C_out, H, W) or (B, C_out, D, H, W); channels-last (-3d) on the CPU, else contiguous.
+    """
+    conv, norm = block[0], block[1]
+    folded = isinstance(norm, torch.nn.Identity)
+    if kernels is not None and folded and not torch.is_grad_enabled() and one_input_conv_applies(x, conv):
+        return one_input_conv(kernels, x, conv, relu=True)
+    if folded and onednn_fused.applies(x, block):
+        y = onednn_fused.conv(x, conv, relu=True)
+    else:
+        y = block(x)
+    if y.device.type != "cpu":
+        return y.contiguous()
+    return y.contiguous(memory_format=torch.channels_last if y.dim() == 4 else torch.channels_last_3d)
+
 
 def view_weight_layers(net: torch.nn.Module) -> tuple[torch.nn.Conv2d, torch.nn.Conv2d, torch.nn.Conv2d] | None:
     """The three 1x1 convs of a BatchNorm-folded ``ViewWeightNet`` (conv, Identity, ReLU, conv,

@@ -7,7 +7,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from zipmvs_ros.model.cpu_kernels import CpuKernels, one_output_conv
+from zipmvs_ros.model.cpu_kernels import CpuKernels, one_input_block, one_output_conv
 from zipmvs_ros.model.layers import ConvBnReLU
 
 
@@ -63,9 +63,9 @@ class ARNet(nn.Module):
         Returns A (B, 1, H, W)."""
         if confidence.device.type != "cpu" or torch.is_grad_enabled():
             return self.head(self.body(confidence)).clamp(self.zeta_min, self.zeta_max)
-        # CPU inference: a 1-channel map reads as contiguous in either layout and the first
-        # conv's output would stay NCHW; the 8- and 16-channel convs are faster channels-last.
-        x = self.body[0](confidence).contiguous(memory_format=torch.channels_last)
+        # CPU inference: the 8- and 16-channel convs are faster channels-last; the first layer
+        # (one input channel) writes that layout (the one-input kernel where loaded).
+        x = one_input_block(kernels, confidence, self.body[0])
         x = self.body[2](self.body[1](x))
         return one_output_conv(kernels, x, self.head).contiguous().clamp(self.zeta_min, self.zeta_max)
 

@@ -6,7 +6,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from zipmvs_ros.model import onednn_fused
-from zipmvs_ros.model.cpu_kernels import CpuKernels, one_output_conv
+from zipmvs_ros.model.cpu_kernels import CpuKernels, one_input_block, one_output_conv
 from zipmvs_ros.model.layers import ConvBnReLU
 
 
@@ -37,7 +37,7 @@ class DepthRefinement(nn.Module):
             image: (B, 3, H, W) reference image in [0, 1].
             depth: (B, 1, h, w) level-1 depth, h = ceil(H / 2).
             d_min, d_max: (B,).
-            kernels: the fused CPU kernels (inference only: the residual conv then runs there).
+            kernels: the fused CPU kernels (inference only: the first and the residual conv run there).
 
         Returns:
             (B, 1, H, W) refined depth.
@@ -49,9 +49,9 @@ class DepthRefinement(nn.Module):
         # oneDNN's 2D convolutions run markedly faster on channels-last tensors on CPU (the
         # layout then propagates through every conv below; the arithmetic is the same).
         layout = torch.channels_last if image.device.type == "cpu" else torch.contiguous_format
-        # A 1-channel map reads as contiguous in either layout (and the first conv's output would
-        # stay in the plain one): the layout is set again on its 8-channel output.
-        branch = self.depth_branch[0](norm).contiguous(memory_format=layout)
+        # The first layer reads a 1-channel map (the one-input kernel where loaded); its 8-channel
+        # output comes back channels-last on the CPU.
+        branch = one_input_block(kernels, norm, self.depth_branch[0])
         up = self._upsample(self.depth_branch[1](branch))[:, :, :h, :w]
         del branch
         if up.shape[2:] != (h, w):

@@ -13,7 +13,7 @@ import torch
 from torch import nn
 
 from zipmvs_ros.model import onednn_fused
-from zipmvs_ros.model.cpu_kernels import CpuKernels, one_output_conv
+from zipmvs_ros.model.cpu_kernels import CpuKernels, one_input_block, one_output_conv
 from zipmvs_ros.model.layers import Conv3d, ConvBnReLU3d, ConvTranspose3d, resize_to
 
 
@@ -71,10 +71,9 @@ class CostRegularization(nn.Module):
         transposed conv) with its ReLU one oneDNN call: the same function as ``forward`` (the
         decoders 3-4x faster than the per-slice path, the U-Net of level 1 at 5 x 256 x 368
         65 -> 44 ms on this project's 2-core Xeon)."""
-        cl = torch.channels_last_3d
-        # A 1-channel cost reads as contiguous either way, and oneDNN would keep enc0's output in
-        # the plain layout: convert it, the rest then stays channels-last.
-        x0 = onednn_fused.conv(cost.contiguous(memory_format=cl), self.enc0[0], relu=True).contiguous(memory_format=cl)
+        # The first layer reads the 1-channel cost: the one-input kernel where loaded (it writes
+        # channels-last-3d; oneDNN's output is converted), the rest then stays channels-last.
+        x0 = one_input_block(kernels, cost, self.enc0)
         x1 = onednn_fused.conv(x0, self.enc1[0], relu=True)
         x2 = onednn_fused.conv(x1, self.enc2[0], relu=True)
         x3 = onednn_fused.conv(x2, self.enc3[0], relu=True)

@@ -10,13 +10,13 @@
 #include <ATen/ATen.h>
 #include <ATen/Parallel.h>
 
+#include "conv_rows.h"
 #include "target_clones.h"
 
 #include <cstdint>
 
 namespace {
 
-constexpr int kMaxRows = 9;  // (kd, ky) source rows of one output row
 
 // One output voxel at x from the valid source rows, taps kx0 .. kx1 - 1 (the image borders).
 template <int C>
@@ -108,22 +108,10 @@ at::Tensor one_channel_conv(const at::Tensor& x, const at::Tensor& weight, const
   float* po = out.data_ptr<float>();
   const int64_t row_len = W * C;
   at::parallel_for(0, B * D * H, 1, [&](int64_t begin, int64_t end) {
-    const float* rows[kMaxRows];
-    const float* taps[kMaxRows];
+    const float* rows[kMaxSourceRows];
+    const float* taps[kMaxSourceRows];
     for (int64_t r = begin; r < end; ++r) {
-      const int64_t b = r / (D * H), d = (r / H) % D, y = r % H;
-      int n = 0;
-      for (int64_t kd = 0; kd < KD; ++kd) {
-        const int64_t ds = KD == 1 ? d : d + kd - 1;
-        if (ds < 0 || ds >= D) continue;
-        for (int64_t ky = 0; ky < 3; ++ky) {
-          const int64_t ys = y + ky - 1;
-          if (ys < 0 || ys >= H) continue;
-          rows[n] = px + ((b * D + ds) * H + ys) * row_len;
-          taps[n] = pw + (kd * 3 + ky) * 3 * C;
-          ++n;
-        }
-      }
+      const int n = source_rows(r, D, H, KD, px, row_len, pw, 3 * C, rows, taps);
       float* o = po + r * W;
       if (C == 8) {
         rows_8(rows, taps, n, W, b0, o);
