@@ -114,8 +114,38 @@ def test_gru_kernel_equals_eager_sampling_and_loop(kernels: ck.CpuKernels, hidde
         cand = torch.tanh(torch.addmm(gates[2 * hidden :], w_c, zr[hidden:] * hid))
         hid = torch.lerp(hid, cand, zr[:hidden])
     got = ck.fused_gru(kernels, fx_init, fx_gates, w_init_d, w_gate_d, w_zr, w_c, norm_depth, outer, fractions)
-    assert got.shape == (n, hidden)
-    torch.testing.assert_close(got.t(), hid, rtol=0, atol=2e-6)
+    assert got.shape == (hidden, n)
+    torch.testing.assert_close(got, hid, rtol=0, atol=2e-6)
+
+
+@pytest.mark.parametrize("hidden, b, h, w", [(8, 1, 5, 37), (8, 2, 3, 16), (16, 1, 4, 17), (8, 1, 1, 1), (8, 1, 6, 50)])
+def test_gds_head_kernel_equals_the_head(kernels: ck.CpuKernels, hidden: int, b: int, h: int, w: int) -> None:
+    """Both hidden sizes, two batch elements, widths below, at and around the 16-pixel chunks,
+    a single pixel (only the centre tap)."""
+    from zipmvs_ros.model.gds import DepthSpeculator
+
+    torch.manual_seed(hidden + h * w)
+    head = DepthSpeculator(16, 4, 4.0, hidden=hidden).head.eval()
+    for p in head.parameters():
+        torch.nn.init.normal_(p, std=0.4)
+    layers = ck.gds_head_layers(head, hidden)
+    assert layers is not None
+    planes = torch.randn(hidden, b, h, w)
+    with torch.inference_mode():
+        expected = head(planes.transpose(0, 1))
+        got = ck.fused_gds_head(kernels, planes, layers)
+    assert got.shape == (b, 2, h, w) and got.is_contiguous()
+    torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-5)
+
+
+def test_gds_head_kernel_declines_other_heads() -> None:
+    from zipmvs_ros.model.gds import DepthSpeculator
+
+    head = DepthSpeculator(16, 4, 4.0, hidden=8).head
+    assert ck.gds_head_layers(head, 8) is not None
+    assert ck.gds_head_layers(head, 16) is None  # not the hidden size it reads
+    assert ck.gds_head_layers(DepthSpeculator(16, 4, 4.0, hidden=5).head, 5) is None
+    assert ck.gds_head_layers(torch.nn.Sequential(*list(head)[:3]), 8) is None
 
 
 @pytest.mark.parametrize(
@@ -287,7 +317,13 @@ def test_folded_network_with_kernels_gives_the_folded_eager_depth(
         first_layers.append(args[0].shape[1])
         return kernels.one_input_conv(*args)
 
-    replaced = dataclasses.replace(kernels, one_channel_conv=counted, one_input_conv=counted_first)
+    heads: list[int] = []
+
+    def counted_head(*args: torch.Tensor) -> torch.Tensor:
+        heads.append(args[0].shape[0])
+        return kernels.gds_head(*args)
+
+    replaced = dataclasses.replace(kernels, one_channel_conv=counted, one_input_conv=counted_first, gds_head=counted_head)
     monkeypatch.setattr(zipmvs_module, "load_cpu_kernels", lambda: replaced)
     model.use_cpu_kernels = True
     fused = predict(model, *_inputs())
@@ -295,6 +331,7 @@ def test_folded_network_with_kernels_gives_the_folded_eager_depth(
     # Three U-Net first layers (48, 5, 5 hypotheses), two ARNet first layers and the refinement's
     # depth branch (D = 1).
     assert sorted(first_layers) == [1, 1, 1, 5, 5, 48]
+    assert len(heads) == sum(ZipMVSConfig().gds_directions)  # every GDS direction's head
     assert ck.view_weight_layers(model.view_weights) is not None  # level 3 took the view-weight kernel
     torch.testing.assert_close(fused.depth, eager.depth, rtol=1e-4, atol=1e-5)
     torch.testing.assert_close(fused.confidence, eager.confidence, rtol=1e-4, atol=1e-4)

@@ -9,7 +9,9 @@
   and weights, border padding) and the convolutional GRU over them, block by block in cache
   instead of ~20 passes over (rows, pixels) matrices plus the eager grid / grid_sample /
   re-layout passes (exp by a polynomial with ~2e-7 relative error instead of torch's; the test
-  bounds the effect on the speculative depth). The hidden state comes back pixel-major.
+  bounds the effect on the speculative depth). The hidden state comes back as (hd, N) planes.
+- ``gds_head`` (csrc/gds_head.cpp): GDS's depth head (3x3 conv + ReLU, 1x1 + ReLU, 1x1 to 2
+  channels) from those planes in one pass, the 8 intermediate channels kept in registers.
 - ``one_channel_conv`` (csrc/one_channel_conv.cpp): a 3x3(x3) conv to a single output channel
   on a channels-last input (the U-Net probability heads, ARNet's head, the refinement's
   residual), where oneDNN leaves most vector lanes idle.
@@ -51,9 +53,16 @@ LOGGER = logging.getLogger(__name__)
 CSRC = Path(__file__).with_name("csrc")
 SOURCES = tuple(
     CSRC / name
-    for name in ("warp_correlation.cpp", "gds_gru.cpp", "one_channel_conv.cpp", "one_input_conv.cpp", "view_weights.cpp")
+    for name in (
+        "warp_correlation.cpp",
+        "gds_gru.cpp",
+        "gds_head.cpp",
+        "one_channel_conv.cpp",
+        "one_input_conv.cpp",
+        "view_weights.cpp",
+    )
 )
-HEADERS = (CSRC / "target_clones.h", CSRC / "conv_rows.h")
+HEADERS = (CSRC / "target_clones.h", CSRC / "conv_rows.h", CSRC / "vec16.h")
 LIBRARY_NAME = "zipmvs_cpu_kernels"
 # Portable flags: the build cache may be shared between machines (a container image), so no
 # -march=native (the GRU kernel carries its own AVX-512 / AVX2 clones, picked at load time).
@@ -71,6 +80,8 @@ VIEW_WEIGHT_MAX_GROUPS = 16
 VIEW_WEIGHT_MAX_HIDDEN = 32
 # Input channels the one-output-channel convolution is compiled for.
 ONE_CHANNEL_CONV_INPUTS = frozenset((8, 16))
+# Hidden sizes the GDS head kernel is compiled for.
+GDS_HEAD_HIDDEN = frozenset((8, 16))
 # Output channels the one-input-channel convolution is compiled for.
 ONE_INPUT_CONV_OUTPUTS = frozenset((8, 16))
 
@@ -81,6 +92,7 @@ class CpuKernels:
 
     warp_group_correlation: Op
     gds_gru: Op
+    gds_head: Op
     one_channel_conv: Op
     one_input_conv: Op
     view_weights: Op
@@ -129,7 +141,9 @@ def load_cpu_kernels() -> CpuKernels | None:
             )
         LOGGER.info("fused CPU kernels ready in %.1f s", time.perf_counter() - t0)
         ops = torch.ops.zipmvs
-        return CpuKernels(ops.warp_group_correlation, ops.gds_gru, ops.one_channel_conv, ops.one_input_conv, ops.view_weights)
+        return CpuKernels(
+            ops.warp_group_correlation, ops.gds_gru, ops.gds_head, ops.one_channel_conv, ops.one_input_conv, ops.view_weights
+        )
     except (ImportError, OSError, RuntimeError, subprocess.CalledProcessError) as exc:
         LOGGER.warning("fused CPU kernels not available (%s); using the eager ops", exc)
         return None
@@ -205,7 +219,7 @@ def fused_gru(
         fractions: (S,) each sample's fraction of ``outer``, outermost first.
 
     Returns:
-        (N, hd): the hidden state pixel-major (a channels-last map once viewed as (B, H, W, hd)).
+        (hd, N): the last hidden state, rows like ``fx_init``'s (``view(hd, B, H, W)`` gives its planes).
     """
     b, _, h, w = norm_depth.shape
     return kernels.gds_gru(
@@ -220,6 +234,49 @@ def fused_gru(
         fractions.float().contiguous(),
         2.0 / max(w - 1, 1),
         2.0 / max(h - 1, 1),
+    )
+
+
+def gds_head_layers(head: torch.nn.Module, hidden: int) -> tuple[torch.nn.Conv2d, torch.nn.Conv2d, torch.nn.Conv2d] | None:
+    """The three convs of a GDS depth head that ``gds_head`` computes (3x3 ``hidden`` -> 8 with
+    padding 1, ReLU, 1x1 8 -> 8, ReLU, 1x1 8 -> 2, all with bias), else None."""
+    layers = list(head) if isinstance(head, torch.nn.Sequential) else []
+    kinds = (torch.nn.Conv2d, torch.nn.ReLU) * 2 + (torch.nn.Conv2d,)
+    if len(layers) != len(kinds) or not all(isinstance(m, k) for m, k in zip(layers, kinds)):
+        return None
+    c1, c2, c3 = layers[0], layers[2], layers[4]
+    shapes = ((c1.in_channels, c1.out_channels, c1.kernel_size), (c2.in_channels, c2.out_channels, c2.kernel_size),
+              (c3.in_channels, c3.out_channels, c3.kernel_size))
+    if shapes != ((hidden, 8, (3, 3)), (8, 8, (1, 1)), (8, 2, (1, 1))) or hidden not in GDS_HEAD_HIDDEN:
+        return None
+    if c1.padding != (1, 1) or c1.stride != (1, 1) or c1.dilation != (1, 1) or c1.groups != 1:
+        return None
+    if any(c.bias is None for c in (c1, c2, c3)):
+        return None
+    return c1, c2, c3
+
+
+def fused_gds_head(
+    kernels: CpuKernels, planes: torch.Tensor, layers: tuple[torch.nn.Conv2d, torch.nn.Conv2d, torch.nn.Conv2d]
+) -> torch.Tensor:
+    """The GDS depth head on the GRU's hidden planes, one pass.
+
+    Args:
+        planes: (hd, B, H, W) hidden state (``fused_gru``'s rows viewed so).
+        layers: from ``gds_head_layers``.
+
+    Returns:
+        (B, 2, H, W) contiguous, ``head(planes.transpose(0, 1))``.
+    """
+    c1, c2, c3 = layers
+    return kernels.gds_head(
+        planes.float().contiguous(),
+        c1.weight.permute(2, 3, 1, 0).float().contiguous(),  # (ky, kx, c, o)
+        c1.bias.float().contiguous(),
+        c2.weight[:, :, 0, 0].float().contiguous(),
+        c2.bias.float().contiguous(),
+        c3.weight[:, :, 0, 0].float().contiguous(),
+        c3.bias.float().contiguous(),
     )
 
 

@@ -28,7 +28,14 @@ from torch import nn
 from torch.nn import functional as F
 
 from zipmvs_ros.model import onednn_fused
-from zipmvs_ros.model.cpu_kernels import GRU_MAX_HIDDEN, GRU_MAX_SAMPLES, CpuKernels, fused_gru
+from zipmvs_ros.model.cpu_kernels import (
+    GRU_MAX_HIDDEN,
+    GRU_MAX_SAMPLES,
+    CpuKernels,
+    fused_gds_head,
+    fused_gru,
+    gds_head_layers,
+)
 
 
 def _to_normalised_inverse(depth: torch.Tensor, d_min: torch.Tensor, d_max: torch.Tensor) -> torch.Tensor:
@@ -155,6 +162,7 @@ class DepthSpeculator(nn.Module):
         use_kernel = (
             kernels is not None and not torch.is_grad_enabled() and hd <= GRU_MAX_HIDDEN and self.samples <= GRU_MAX_SAMPLES
         )
+        head_layers = gds_head_layers(self.head, hd) if use_kernel else None
         if not use_kernel:
             ys, xs = torch.meshgrid(
                 torch.arange(h, device=feature.device, dtype=feature.dtype),
@@ -165,11 +173,15 @@ class DepthSpeculator(nn.Module):
         # One direction at a time: memory holds a single hidden state, not K of them.
         for k in range(self.directions):
             if use_kernel:
-                # Sampling and GRU in one pass; the hidden state comes back pixel-major, i.e. a
-                # channels-last (B, hd, H, W) map without a copy.
+                # Sampling and GRU in one pass, the hidden state as (hd, B, H, W) planes; the
+                # head kernel reads those and writes (B, 2, H, W) in one more pass.
                 outer = self._outer_offsets(learned, k)
                 rows = fused_gru(kernels, fx_init, fx_gates, w_init_d, w_gate_d, w_h_zr, w_h_c, norm_depth, outer, self.fractions)
-                hid_map = rows.view(b, h, w, hd).permute(0, 3, 1, 2)
+                planes = rows.view(hd, b, h, w)
+                if head_layers is not None:
+                    outs.append(fused_gds_head(kernels, planes, head_layers))
+                    continue
+                hid_map = planes.transpose(0, 1).contiguous(memory_format=layout)
             else:
                 offsets = self.sample_offsets(learned, k)  # (B, S, H, W, 2)
                 gx = (xs + offsets[..., 0]) * (2.0 / max(w - 1, 1)) - 1.0

@@ -14,13 +14,16 @@
 // matrices), computed block by block so the state stays in cache instead of ~20 passes over
 // (rows, pixels) arrays per direction, and without the eager grid, grid_sample and re-layout
 // passes. exp is a Cephes-style polynomial (relative error ~2e-7) written as plain loops the
-// compiler vectorises; one clone per ISA is dispatched at load. The last hidden state is written
-// pixel-major, (N, hd): the channels-last layout the depth head's convolutions read.
+// compiler vectorises; one clone per ISA is dispatched at load. With GCC, hidden sizes 8 and 16
+// run 16 pixels at a time with the whole state in vector registers (about 1.3x the block
+// arrays at 256 x 368, the same float operations). The last hidden state comes back as (hd, N)
+// planes, what the fused depth head (gds_head.cpp) reads.
 #include <torch/library.h>
 #include <ATen/ATen.h>
 #include <ATen/Parallel.h>
 
 #include "target_clones.h"
+#include "vec16.h"
 
 #include <cstdint>
 #include <cstring>
@@ -81,6 +84,79 @@ inline void preactivation(float* a, const float* g, float w, const float* s, con
   }
   for (int p = 0; p < nb; ++p) a[p] = (g[p] + w * s[p]) + a[p];
 }
+
+#if defined(__GNUC__) && !defined(__clang__)
+#define ZIPMVS_GRU_IN_REGISTERS 1
+
+typedef int32_t IVec __attribute__((vector_size(kLanes * sizeof(int32_t))));
+
+// exp_block's operations on one vector of 16 lanes.
+__attribute__((always_inline)) inline Vec exp_vec(Vec v) {
+  const Vec hi = Vec{} + 88.0f, lo = Vec{} - 87.0f;
+  v = v > hi ? hi : v;
+  v = v < lo ? lo : v;
+  const Vec fn = (v * 1.44269504088896341f + 12582912.0f) - 12582912.0f;
+  Vec r = v - fn * 0.693359375f;
+  r = r + fn * 2.12194440e-4f;
+  const Vec r2 = r * r;
+  Vec p = Vec{} + 1.9875691500e-4f;
+  p = p * r + 1.3981999507e-3f;
+  p = p * r + 8.3334519073e-3f;
+  p = p * r + 4.1665795894e-2f;
+  p = p * r + 1.6666665459e-1f;
+  p = p * r + 5.0000001201e-1f;
+  const IVec bits = (__builtin_convertvector(fn, IVec) + 127) << 23;
+  Vec scale;
+  std::memcpy(&scale, &bits, sizeof(Vec));
+  return (p * r2 + r + 1.0f) * scale;
+}
+
+__attribute__((always_inline)) inline Vec sigmoid_vec(Vec x) { return 1.0f / (1.0f + exp_vec(-x)); }
+
+__attribute__((always_inline)) inline Vec tanh_vec(Vec x) { return 1.0f - 2.0f / (exp_vec(2.0f * x) + 1.0f); }
+
+// preactivation() for one gate row on 16 pixels whose state sits in registers.
+template <int HD>
+__attribute__((always_inline)) inline Vec preactivation_vec(const float* g, float w, const Vec& s, const float* w_row,
+                                                            const Vec* state) {
+  Vec a = Vec{};
+  for (int j = 0; j < HD; ++j) a += w_row[j] * state[j];
+  return (load(g) + w * s) + a;
+}
+
+// The GRU of gru_range on 16 pixels (global index p, offset q in the block's samples) with the
+// hidden state, gates and candidate held in vector registers (HD vectors each) instead of
+// block arrays: the same float operations in the same order, a fraction of the loads and stores.
+// Writes the last hidden state to out[i * n_pix + p .. + 15] (the (hd, N) rows).
+template <int HD>
+__attribute__((always_inline)) inline void gru_group(const float* fx_init, const float* fx_gates, const float* w_init_d,
+                                                     const float* w_gate_d, const float* w_zr, const float* w_c,
+                                                     int64_t n_pix, int64_t p, const float (*samp)[kBlock], int q,
+                                                     int64_t steps, float* out) {
+  Vec h[HD], a[HD], c[HD];
+  const Vec s0 = load(samp[0] + q);
+  for (int i = 0; i < HD; ++i) h[i] = tanh_vec(load(fx_init + i * n_pix + p) + w_init_d[i] * s0);
+  for (int64_t t = 1; t < steps; ++t) {
+    const Vec st = load(samp[t] + q);
+    // r, then r * h in the same registers.
+    for (int i = 0; i < HD; ++i) {
+      const int64_t row = HD + i;
+      a[i] = sigmoid_vec(preactivation_vec<HD>(fx_gates + row * n_pix + p, w_gate_d[row], st, w_zr + row * HD, h));
+    }
+    for (int i = 0; i < HD; ++i) a[i] = a[i] * h[i];
+    for (int i = 0; i < HD; ++i) {
+      const int64_t row = 2 * HD + i;
+      c[i] = tanh_vec(preactivation_vec<HD>(fx_gates + row * n_pix + p, w_gate_d[row], st, w_c + i * HD, a));
+    }
+    // z from the old state (all of it before any update), then the update.
+    for (int i = 0; i < HD; ++i) {
+      a[i] = sigmoid_vec(preactivation_vec<HD>(fx_gates + i * n_pix + p, w_gate_d[i], st, w_zr + i * HD, h));
+    }
+    for (int i = 0; i < HD; ++i) h[i] = h[i] + a[i] * (c[i] - h[i]);
+  }
+  for (int i = 0; i < HD; ++i) store(out + i * n_pix + p, h[i]);
+}
+#endif
 
 // The direction's samples for pixels p0 .. p0 + nb - 1 into samp[t][p]. The float operations
 // are the eager path's: offset = outer * frac, grid = (pixel + offset) * 2 / (size - 1) - 1, then
@@ -149,6 +225,18 @@ void gru_range(const float* fx_init, const float* fx_gates, const float* w_init_
   for (int64_t p0 = begin; p0 < end; p0 += kBlock) {
     const int nb = static_cast<int>(end - p0 < kBlock ? end - p0 : kBlock);
     sample_block(depth, outer, frac, steps, H, W, nx, ny, p0, nb, samp);
+#ifdef ZIPMVS_GRU_IN_REGISTERS
+    if (nb == kBlock && (hd == 8 || hd == 16)) {
+      for (int q = 0; q < kBlock; q += kLanes) {
+        if (hd == 8) {
+          gru_group<8>(fx_init, fx_gates, w_init_d, w_gate_d, w_zr, w_c, n_pix, p0 + q, samp, q, steps, out);
+        } else {
+          gru_group<16>(fx_init, fx_gates, w_init_d, w_gate_d, w_zr, w_c, n_pix, p0 + q, samp, q, steps, out);
+        }
+      }
+      continue;
+    }
+#endif
     for (int64_t i = 0; i < hd; ++i) {
       const float* f = fx_init + i * n_pix + p0;
       const float w = w_init_d[i];
@@ -172,10 +260,7 @@ void gru_range(const float* fx_init, const float* fx_gates, const float* w_init_
         for (int p = 0; p < nb; ++p) h[i][p] = h[i][p] + zr[i][p] * (c[i][p] - h[i][p]);
       }
     }
-    float* o = out + p0 * hd;
-    for (int p = 0; p < nb; ++p) {
-      for (int64_t i = 0; i < hd; ++i) o[p * hd + i] = h[i][p];
-    }
+    for (int64_t i = 0; i < hd; ++i) std::memcpy(out + i * n_pix + p0, h[i], sizeof(float) * nb);
   }
 }
 
@@ -183,7 +268,7 @@ void gru_range(const float* fx_init, const float* fx_gates, const float* w_init_
 // depth (B, H, W) normalised inverse depth, outer (B, 2, H, W) the outermost sample's offset
 // (dx, dy) in pixels, frac (S) the samples' fractions of it (outermost first), nx / ny the grid
 // normalisation 2 / max(W - 1, 1), 2 / max(H - 1, 1); N = B H W. Returns the last hidden state
-// (N, hd), pixel-major.
+// (hd, N), the layout of fx_init (planes of the (B, H, W) pixels, what the depth head reads).
 at::Tensor gds_gru(const at::Tensor& fx_init, const at::Tensor& fx_gates, const at::Tensor& w_init_d,
                    const at::Tensor& w_gate_d, const at::Tensor& w_zr, const at::Tensor& w_c,
                    const at::Tensor& depth, const at::Tensor& outer, const at::Tensor& frac, double nx,
@@ -205,7 +290,7 @@ at::Tensor gds_gru(const at::Tensor& fx_init, const at::Tensor& fx_gates, const 
                   out_off.size(2) == dep.size(1) && out_off.size(3) == dep.size(2),
               "gds_gru: outer must be (B, 2, H, W)");
   const int64_t H = dep.size(1), W = dep.size(2);
-  auto out = at::empty({n_pix, hd}, fi.options());
+  auto out = at::empty({hd, n_pix}, fi.options());
   const float *pfi = fi.data_ptr<float>(), *pfg = fg.data_ptr<float>(), *pwi = wi.data_ptr<float>();
   const float *pwg = wg.data_ptr<float>(), *pwzr = wzr.data_ptr<float>(), *pwc = wc.data_ptr<float>();
   const float *pd = dep.data_ptr<float>(), *po_off = out_off.data_ptr<float>(), *pfr = fr.data_ptr<float>();

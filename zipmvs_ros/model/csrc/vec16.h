@@ -1,0 +1,46 @@
+// A 16-float vector (GCC/Clang vector extension: one zmm register with AVX-512, two ymm with
+// AVX2, four xmm / NEON registers elsewhere) and the helpers the kernels share (static: each
+// translation unit inlines its own copy under its own flags).
+#pragma once
+
+#include <cstdint>
+#include <cstring>
+
+constexpr int kLanes = 16;
+typedef float Vec __attribute__((vector_size(kLanes * sizeof(float))));
+
+__attribute__((always_inline)) static inline Vec load(const float* p) {
+  Vec v;
+  std::memcpy(&v, p, sizeof(Vec));
+  return v;
+}
+
+__attribute__((always_inline)) static inline void store(float* p, const Vec& v) { std::memcpy(p, &v, sizeof(Vec)); }
+
+// The CO x 16 block acc[o][l] written channels-last, out[l * CO + o]. With GCC: log2(CO) rounds
+// of pairwise lane interleaving (vector i with vector i + CO / 2, low and high halves; a perfect
+// shuffle, whose CO-fold application is the transpose), then whole-vector stores.
+template <int CO>
+__attribute__((always_inline)) static inline void store_interleaved(Vec* acc, float* out) {
+#if defined(__GNUC__) && !defined(__clang__)
+  typedef int Index __attribute__((vector_size(kLanes * sizeof(int))));
+  const Index lo = {0, 16, 1, 17, 2, 18, 3, 19, 4, 20, 5, 21, 6, 22, 7, 23};
+  const Index hi = {8, 24, 9, 25, 10, 26, 11, 27, 12, 28, 13, 29, 14, 30, 15, 31};
+  for (int round = 1; round < CO; round *= 2) {
+    Vec next[CO];
+    for (int i = 0; i < CO / 2; ++i) {
+      next[2 * i] = __builtin_shuffle(acc[i], acc[i + CO / 2], lo);
+      next[2 * i + 1] = __builtin_shuffle(acc[i], acc[i + CO / 2], hi);
+    }
+    for (int i = 0; i < CO; ++i) acc[i] = next[i];
+  }
+  for (int i = 0; i < CO; ++i) store(out + i * kLanes, acc[i]);
+#else
+  float tmp[CO][kLanes];
+  for (int o = 0; o < CO; ++o) std::memcpy(tmp[o], &acc[o], sizeof(Vec));
+  for (int l = 0; l < kLanes; ++l) {
+    for (int o = 0; o < CO; ++o) out[l * CO + o] = tmp[o][l];
+  }
+#endif
+}
+
