@@ -178,35 +178,45 @@ def test_one_channel_conv_declines_what_it_does_not_compute() -> None:
     assert not ck.one_channel_conv_applies(y, torch.nn.Conv2d(4, 1, 3, padding=1))  # 4 channels
 
 
-@pytest.mark.parametrize(
-    "shape", [(1, 1, 5, 13, 37), (2, 1, 3, 4, 16), (1, 1, 1, 3, 1), (1, 1, 4, 2, 17), (2, 1, 17, 33), (1, 1, 5, 1), (1, 1, 6, 50)]
-)
-@pytest.mark.parametrize("c_out, relu", [(8, True), (16, True), (8, False)])
-def test_one_input_conv_equals_torch(kernels: ck.CpuKernels, shape: tuple[int, ...], c_out: int, relu: bool) -> None:
-    """2D and 3D, 8 and 16 outputs, widths below, at and around the kernel's 16-voxel chunks
-    (the borders take the padded path), single-pixel rows/columns/slices."""
-    torch.manual_seed(len(shape) * 100 + shape[-1] + c_out)
-    conv = (torch.nn.Conv3d if len(shape) == 5 else torch.nn.Conv2d)(1, c_out, 3, padding=1)
-    x = torch.randn(shape)
-    assert ck.one_input_conv_applies(x, conv)
+_PLANAR_SHAPES_3D = [(1, 5, 13, 37), (2, 3, 4, 16), (1, 1, 3, 1), (1, 4, 2, 17)]
+_PLANAR_SHAPES_2D = [(2, 17, 33), (1, 5, 1), (1, 6, 50)]
+# (C_in, C_out, relu, channels_last, residual); 3D volumes come with one channel only (the cost).
+_PLANAR_3D = [(1, 8, True, True, False), (1, 16, True, True, False), (1, 8, False, False, False)]
+_PLANAR_2D = _PLANAR_3D + [(3, 8, True, False, False), (3, 8, True, True, False), (8, 8, True, True, True), (8, 8, False, False, True)]
+_PLANAR_CASES = [(s, *c) for s in _PLANAR_SHAPES_3D for c in _PLANAR_3D] + [(s, *c) for s in _PLANAR_SHAPES_2D for c in _PLANAR_2D]
+
+
+@pytest.mark.parametrize("shape, c_in, c_out, relu, channels_last, residual", _PLANAR_CASES)
+def test_planar_conv_equals_torch(
+    kernels: ck.CpuKernels, shape: tuple[int, ...], c_in: int, c_out: int, relu: bool, channels_last: bool, residual: bool
+) -> None:
+    """2D and 3D (3D only from one channel, as used), every compiled channel pair, both output
+    layouts, with and without a residual, widths below, at and around the kernel's 16-voxel
+    chunks (the borders take the padded path), single-pixel rows/columns/slices."""
+    torch.manual_seed(len(shape) * 100 + shape[-1] + c_out + c_in)
+    conv = (torch.nn.Conv3d if len(shape) == 4 else torch.nn.Conv2d)(c_in, c_out, 3, padding=1)
+    x = torch.randn(shape[0], c_in, *shape[1:])
+    assert ck.planar_conv_applies(x, conv)
+    extra = torch.randn(shape[0], c_out, *shape[1:]) if residual else None
     with torch.inference_mode():
-        expected = conv(x)
+        expected = conv(x) + (extra if residual else 0.0)
         expected = torch.relu(expected) if relu else expected
-        got = ck.one_input_conv(kernels, x, conv, relu)
-    layout = torch.channels_last_3d if len(shape) == 5 else torch.channels_last
+        got = ck.planar_conv(kernels, x, conv.weight, conv.bias, relu, channels_last, extra)
+    layout = (torch.channels_last_3d if len(shape) == 4 else torch.channels_last) if channels_last else torch.contiguous_format
     assert got.shape == expected.shape and got.is_contiguous(memory_format=layout)
     torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-5)
 
 
-def test_one_input_conv_declines_what_it_does_not_compute() -> None:
+def test_planar_conv_declines_what_it_does_not_compute() -> None:
     x = torch.randn(1, 1, 3, 6, 7)
-    assert ck.one_input_conv_applies(x, torch.nn.Conv3d(1, 8, 3, padding=1))
-    assert not ck.one_input_conv_applies(x, torch.nn.Conv3d(1, 4, 3, padding=1))  # 4 outputs
-    assert not ck.one_input_conv_applies(x, torch.nn.Conv3d(1, 8, 3, padding=1, stride=2))
-    assert not ck.one_input_conv_applies(x, torch.nn.Conv3d(1, 8, 5, padding=2))
-    assert not ck.one_input_conv_applies(x.double(), torch.nn.Conv3d(1, 8, 3, padding=1).double())
+    assert ck.planar_conv_applies(x, torch.nn.Conv3d(1, 8, 3, padding=1))
+    assert not ck.planar_conv_applies(x, torch.nn.Conv3d(1, 4, 3, padding=1))  # 4 outputs
+    assert not ck.planar_conv_applies(x, torch.nn.Conv3d(1, 8, 3, padding=1, stride=2))
+    assert not ck.planar_conv_applies(x, torch.nn.Conv3d(1, 8, 5, padding=2))
+    assert not ck.planar_conv_applies(x.double(), torch.nn.Conv3d(1, 8, 3, padding=1).double())
     y = torch.randn(1, 2, 6, 7)
-    assert not ck.one_input_conv_applies(y, torch.nn.Conv2d(2, 8, 3, padding=1))  # 2 inputs
+    assert not ck.planar_conv_applies(y, torch.nn.Conv2d(2, 8, 3, padding=1))  # 2 inputs
+    assert not ck.planar_conv_applies(torch.randn(1, 8, 6, 7), torch.nn.Conv2d(8, 16, 3, padding=1))  # 8 -> 16
 
 
 def test_one_input_block_folds_only_what_it_may(kernels: ck.CpuKernels) -> None:
@@ -300,22 +310,22 @@ def test_folded_network_with_kernels_gives_the_folded_eager_depth(
     kernels: ck.CpuKernels, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """What DepthEstimator runs (BatchNorm folded: the fused U-Nets, whose heads and the
-    refinement's residual then go through one_channel_conv, and whose first layers, ARNet's and
-    the refinement depth branch's through one_input_conv) against the same network without the
-    kernels."""
+    refinement's residual then go through one_channel_conv, and whose first layers, ARNet's, the
+    refinement's and the pyramid stem's through planar_conv) against the same network without
+    the kernels."""
     torch.manual_seed(0)
     model = fold_batchnorm(ZipMVS(ZipMVSConfig()).eval())
     eager = predict(model, *_inputs())
     calls: list[int] = []
-    first_layers: list[int] = []
+    planar: list[tuple[int, int]] = []
 
     def counted(*args: object) -> torch.Tensor:
         calls.append(args[0].dim())
         return kernels.one_channel_conv(*args)
 
-    def counted_first(*args: object) -> torch.Tensor:
-        first_layers.append(args[0].shape[1])
-        return kernels.one_input_conv(*args)
+    def counted_planar(*args: torch.Tensor) -> torch.Tensor:
+        planar.append((args[0].shape[1], args[0].shape[2]))  # (C_in, D)
+        return kernels.planar_conv(*args)
 
     heads: list[int] = []
 
@@ -323,14 +333,17 @@ def test_folded_network_with_kernels_gives_the_folded_eager_depth(
         heads.append(args[0].shape[0])
         return kernels.gds_head(*args)
 
-    replaced = dataclasses.replace(kernels, one_channel_conv=counted, one_input_conv=counted_first, gds_head=counted_head)
+    replaced = dataclasses.replace(kernels, one_channel_conv=counted, planar_conv=counted_planar, gds_head=counted_head)
     monkeypatch.setattr(zipmvs_module, "load_cpu_kernels", lambda: replaced)
     model.use_cpu_kernels = True
     fused = predict(model, *_inputs())
     assert len(calls) == 6  # three U-Net heads, two ARNet heads and the refinement's residual
-    # Three U-Net first layers (48, 5, 5 hypotheses), two ARNet first layers and the refinement's
-    # depth branch (D = 1).
-    assert sorted(first_layers) == [1, 1, 1, 5, 5, 48]
+    # From one channel: three U-Net first layers (48, 5, 5 hypotheses), two ARNet first layers
+    # and the refinement's depth branch; the stem of each view's pyramid (3 -> 8, 8 -> 8) and the
+    # refinement's image branch and image half of its fusion (3 -> 8, 8 -> 8).
+    n_views = _inputs()[0].shape[1]
+    expected = [(1, 1)] * 3 + [(1, 5), (1, 5), (1, 48)] + [(3, 1), (8, 1)] * (n_views + 1)
+    assert sorted(planar) == sorted(expected)
     assert len(heads) == sum(ZipMVSConfig().gds_directions)  # every GDS direction's head
     assert ck.view_weight_layers(model.view_weights) is not None  # level 3 took the view-weight kernel
     torch.testing.assert_close(fused.depth, eager.depth, rtol=1e-4, atol=1e-5)

@@ -15,9 +15,11 @@
 - ``one_channel_conv`` (csrc/one_channel_conv.cpp): a 3x3(x3) conv to a single output channel
   on a channels-last input (the U-Net probability heads, ARNet's head, the refinement's
   residual), where oneDNN leaves most vector lanes idle.
-- ``one_input_conv`` (csrc/one_input_conv.cpp): a 3x3(x3) conv + ReLU from a single input
-  channel to 8 or 16, written channels-last (the first layer of each U-Net, of ARNet and of the
-  refinement's depth branch), where oneDNN has nothing to vectorise over.
+- ``planar_conv`` (csrc/planar_conv.cpp): a 3x3(x3) conv (+ residual, + ReLU) from 1, 3 or 8
+  input channels stored as planes to 8 or 16, written channels-last or as planes: the first
+  layer of each U-Net, of ARNet and of the refinement's depth branch (one input channel), and
+  the full-resolution layers of the pyramid's stem and of the refinement (3 and 8 channels),
+  where oneDNN has few input channels to vectorise over.
 - ``view_weights`` (csrc/view_weights.cpp): the folded ViewWeightNet (1x1 MLP, max over depth,
   sigmoid) and the group mean of one source's level-3 correlation volume in one pass.
 
@@ -58,7 +60,7 @@ SOURCES = tuple(
         "gds_gru.cpp",
         "gds_head.cpp",
         "one_channel_conv.cpp",
-        "one_input_conv.cpp",
+        "planar_conv.cpp",
         "view_weights.cpp",
     )
 )
@@ -82,8 +84,8 @@ VIEW_WEIGHT_MAX_HIDDEN = 32
 ONE_CHANNEL_CONV_INPUTS = frozenset((8, 16))
 # Hidden sizes the GDS head kernel is compiled for.
 GDS_HEAD_HIDDEN = frozenset((8, 16))
-# Output channels the one-input-channel convolution is compiled for.
-ONE_INPUT_CONV_OUTPUTS = frozenset((8, 16))
+# (input, output) channels the planar-input convolution is compiled for.
+PLANAR_CONV_CHANNELS = frozenset(((1, 8), (1, 16), (3, 8), (8, 8)))
 
 
 @dataclass(frozen=True)
@@ -94,7 +96,7 @@ class CpuKernels:
     gds_gru: Op
     gds_head: Op
     one_channel_conv: Op
-    one_input_conv: Op
+    planar_conv: Op
     view_weights: Op
 
 
@@ -142,7 +144,7 @@ def load_cpu_kernels() -> CpuKernels | None:
         LOGGER.info("fused CPU kernels ready in %.1f s", time.perf_counter() - t0)
         ops = torch.ops.zipmvs
         return CpuKernels(
-            ops.warp_group_correlation, ops.gds_gru, ops.gds_head, ops.one_channel_conv, ops.one_input_conv, ops.view_weights
+            ops.warp_group_correlation, ops.gds_gru, ops.gds_head, ops.one_channel_conv, ops.planar_conv, ops.view_weights
         )
     except (ImportError, OSError, RuntimeError, subprocess.CalledProcessError) as exc:
         LOGGER.warning("fused CPU kernels not available (%s); using the eager ops", exc)
@@ -335,16 +337,17 @@ def one_output_conv(kernels: CpuKernels | None, x: torch.Tensor, layer: torch.nn
         return onednn_fused.conv(x, layer, relu=False)
     return layer(x)
 
-def one_input_conv_applies(x: torch.Tensor, layer: torch.nn.Module) -> bool:
-    """Whether ``one_input_conv`` computes ``layer(x)``: a 3x3(x3) conv from one channel to 8 or
-    16, stride 1, padding 1, on a float32 input."""
-    if not isinstance(layer, (torch.nn.Conv2d, torch.nn.Conv3d)) or layer.in_channels != 1 or layer.groups != 1:
+def planar_conv_applies(x: torch.Tensor, layer: torch.nn.Module) -> bool:
+    """Whether ``planar_conv`` computes ``layer(x)``: a 3x3(x3) conv, stride 1, padding 1, with
+    (input, output) channels it is compiled for, on a float32 CPU input."""
+    if not isinstance(layer, (torch.nn.Conv2d, torch.nn.Conv3d)) or layer.groups != 1:
         return False
     return (
         x.dtype == torch.float32
         and x.device.type == "cpu"
-        and x.shape[1] == 1
-        and layer.out_channels in ONE_INPUT_CONV_OUTPUTS
+        and x.dim() == layer.weight.dim()
+        and x.shape[1] == layer.in_channels
+        and (layer.in_channels, layer.out_channels) in PLANAR_CONV_CHANNELS
         and all(k == 3 for k in layer.kernel_size)
         and all(s == 1 for s in layer.stride)
         and all(p == 1 for p in layer.padding)
@@ -352,27 +355,44 @@ def one_input_conv_applies(x: torch.Tensor, layer: torch.nn.Module) -> bool:
     )
 
 
-def one_input_conv(kernels: CpuKernels, x: torch.Tensor, layer: torch.nn.Conv2d | torch.nn.Conv3d, relu: bool) -> torch.Tensor:
-    """``layer(x)`` (ReLU'd with ``relu``) for a layer and input that ``one_input_conv_applies``
-    accepts.
+def planar_conv(
+    kernels: CpuKernels,
+    x: torch.Tensor,
+    weight: torch.Tensor,
+    bias: torch.Tensor | None,
+    relu: bool,
+    channels_last: bool,
+    residual: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """``relu(conv(x, weight, bias, padding=1) + residual)`` (ReLU with ``relu``, residual if given)
+    for a 3x3(x3) weight with channels ``planar_conv_applies`` accepts.
 
     Args:
-        x: (B, 1, H, W) or (B, 1, D, H, W).
+        x: (B, C_in, H, W) or (B, C_in, D, H, W), read as planes (made contiguous).
+        weight: (C_out, C_in, [3,] 3, 3).
+        residual: (B, C_out, [D,] H, W), any layout (read channels-last).
+        channels_last: the output's layout (else contiguous planes).
 
     Returns:
-        (B, C_out, H, W) channels-last or (B, C_out, D, H, W) channels-last-3d.
+        (B, C_out, [D,] H, W).
     """
-    b = x.shape[0]
-    volume = x.reshape(b, 1 if x.dim() == 4 else x.shape[2], x.shape[-2], x.shape[-1])  # (B, D, H, W)
-    weight = layer.weight[:, 0]  # (C_out, [KD,] 3, 3)
-    taps = weight.unsqueeze(1) if x.dim() == 4 else weight  # (C_out, KD, 3, 3)
-    out = kernels.one_input_conv(volume.contiguous(), taps.permute(1, 2, 3, 0).float().contiguous(), layer.bias, relu)
-    return out[:, 0].permute(0, 3, 1, 2) if x.dim() == 4 else out.permute(0, 4, 1, 2, 3)
+    planes = x if x.dim() == 5 else x.unsqueeze(2)  # (B, C_in, D, H, W)
+    w = weight if weight.dim() == 5 else weight.unsqueeze(2)  # (C_out, C_in, KD, 3, 3)
+    res = None
+    if residual is not None:
+        res5 = residual if residual.dim() == 5 else residual.unsqueeze(2)
+        res = res5.permute(0, 2, 3, 4, 1).float().contiguous()  # (B, D, H, W, C_out)
+    out = kernels.planar_conv(
+        planes.float().contiguous(), w.permute(2, 3, 4, 1, 0).float().contiguous(), bias, res, relu, channels_last
+    )
+    if channels_last:
+        out = out.permute(0, 4, 1, 2, 3)  # (B, C_out, D, H, W) over (B, D, H, W, C_out) memory
+    return out[:, :, 0] if x.dim() == 4 else out
 
 
 def one_input_block(kernels: CpuKernels | None, x: torch.Tensor, block: torch.nn.Sequential) -> torch.Tensor:
     """A Conv-BN-ReLU block (``ConvBnReLU`` / ``ConvBnReLU3d``) on a one-channel input, the output
-    channels-last on the CPU: the ``one_input_conv`` kernel where it applies (loaded, autograd
+    channels-last on the CPU: the ``planar_conv`` kernel where it applies (loaded, autograd
     off, the BatchNorm folded), else the block itself (oneDNN's fused call when folded).
 
     Args:
@@ -383,8 +403,8 @@ def one_input_block(kernels: CpuKernels | None, x: torch.Tensor, block: torch.nn
     """
     conv, norm = block[0], block[1]
     folded = isinstance(norm, torch.nn.Identity)
-    if kernels is not None and folded and not torch.is_grad_enabled() and one_input_conv_applies(x, conv):
-        return one_input_conv(kernels, x, conv, relu=True)
+    if kernels is not None and folded and not torch.is_grad_enabled() and planar_conv_applies(x, conv):
+        return planar_conv(kernels, x, conv.weight, conv.bias, relu=True, channels_last=True)
     if folded and onednn_fused.applies(x, block):
         y = onednn_fused.conv(x, conv, relu=True)
     else:

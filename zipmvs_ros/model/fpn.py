@@ -5,6 +5,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from zipmvs_ros.model.cpu_kernels import CpuKernels, planar_conv, planar_conv_applies
 from zipmvs_ros.model.layers import ConvBnReLU
 
 
@@ -29,10 +30,11 @@ class FeaturePyramid(nn.Module):
         self.out2 = nn.Conv2d(c3, c2, 1, bias=False)
         self.out1 = nn.Conv2d(c3, c1, 1, bias=False)
 
-    def forward(self, image: torch.Tensor, channels_last: bool = False) -> dict[int, torch.Tensor]:
-        """Args: image (B, 3, H, W) in [0, 1]; channels_last: return the features channels-last
-        (what the fused CPU sweep reads; on CPU they are computed that way, so this saves two
-        layout copies per feature), else contiguous.
+    def forward(self, image: torch.Tensor, kernels: CpuKernels | None = None) -> dict[int, torch.Tensor]:
+        """Args: image (B, 3, H, W) in [0, 1]; kernels: the fused CPU kernels (inference only): the
+        full-resolution stem then runs on ``planar_conv`` and the features come back
+        channels-last (what the fused sweep reads; on CPU they are computed that way, so this
+        saves two layout copies per feature), else contiguous.
 
         Returns {1: (B,C1,H/2,W/2), 2: (B,C2,H/4,W/4), 3: (B,C3,H/8,W/8)} (sizes rounded up for
         odd inputs).
@@ -48,10 +50,7 @@ class FeaturePyramid(nn.Module):
         with (out o lat) one 1x1 conv of weight W_out W_lat and bias W_out b_lat: no 64-channel
         map at 1/4 or 1/2 resolution is ever built.
         """
-        if image.device.type == "cpu":
-            # oneDNN's 2D convolutions run markedly faster on channels-last tensors on CPU.
-            image = image.contiguous(memory_format=torch.channels_last)
-        x1 = self.down1(self.stem(image))
+        x1 = self.down1(self._stem(image, kernels))
         x2 = self.down2(x1)
         x3 = self.down3(x2)
         c2 = self.out2.out_channels
@@ -68,8 +67,26 @@ class FeaturePyramid(nn.Module):
         feat1 = F.interpolate(mid[:, c2:], size=x1.shape[2:], mode="bilinear", align_corners=False)
         feat1 = feat1 + F.conv2d(x1, lat1_w, lat1_b)
         feats = {3: feat3, 2: mid[:, :c2], 1: feat1}
-        layout = torch.channels_last if channels_last else torch.contiguous_format
+        layout = torch.channels_last if kernels is not None else torch.contiguous_format
         return {lvl: f.contiguous(memory_format=layout) for lvl, f in feats.items()}
+
+    def _stem(self, image: torch.Tensor, kernels: CpuKernels | None) -> torch.Tensor:
+        """The two full-resolution Conv-BN-ReLUs, (B, 3, H, W) -> (B, 8, H, W) channels-last on the
+        CPU. With the kernels and folded BatchNorms: 3 -> 8 from the image's planes into planes,
+        then 8 -> 8 into channels-last (oneDNN runs 3- and 8-channel layers at half its rate)."""
+        first, second = self.stem[0], self.stem[1]
+        if (
+            kernels is not None
+            and not torch.is_grad_enabled()
+            and all(isinstance(block[1], nn.Identity) for block in (first, second))
+            and planar_conv_applies(image, first[0])
+        ):
+            x = planar_conv(kernels, image, first[0].weight, first[0].bias, relu=True, channels_last=False)
+            return planar_conv(kernels, x, second[0].weight, second[0].bias, relu=True, channels_last=True)
+        if image.device.type == "cpu":
+            # oneDNN's 2D convolutions run markedly faster on channels-last tensors on CPU.
+            image = image.contiguous(memory_format=torch.channels_last)
+        return self.stem(image)
 
 
 def _composed_1x1(w_out: torch.Tensor, lateral: nn.Conv2d) -> tuple[torch.Tensor, torch.Tensor]:

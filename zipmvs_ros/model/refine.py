@@ -6,7 +6,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from zipmvs_ros.model import onednn_fused
-from zipmvs_ros.model.cpu_kernels import CpuKernels, one_input_block, one_output_conv
+from zipmvs_ros.model.cpu_kernels import CpuKernels, one_input_block, one_output_conv, planar_conv, planar_conv_applies
 from zipmvs_ros.model.layers import ConvBnReLU
 
 
@@ -37,7 +37,7 @@ class DepthRefinement(nn.Module):
             image: (B, 3, H, W) reference image in [0, 1].
             depth: (B, 1, h, w) level-1 depth, h = ceil(H / 2).
             d_min, d_max: (B,).
-            kernels: the fused CPU kernels (inference only: the first and the residual conv run there).
+            kernels: the fused CPU kernels (inference only: the 1-, 3- and 8-input convs and the residual conv run there).
 
         Returns:
             (B, 1, H, W) refined depth.
@@ -61,14 +61,34 @@ class DepthRefinement(nn.Module):
         conv, bn = self.fuse[0], self.fuse[1]
         fused = F.conv2d(up, conv.weight[:, :8], conv.bias, padding=1)
         del up
-        # The image's channels-last copy is a temporary: gone before the peak of this sum.
-        fused += F.conv2d(self.image_branch(image.contiguous(memory_format=layout)), conv.weight[:, 8:], None, padding=1)
+        if self._planar(kernels, image):
+            # The image's planes straight into the 3 -> 8 and 8 -> 8 kernels (oneDNN runs 3- and
+            # 8-channel layers at half its rate); the second adds the up-branch half and the ReLU.
+            branch = self.image_branch[0]
+            img = planar_conv(kernels, image, branch.weight, branch.bias, relu=True, channels_last=False)
+            fused = planar_conv(kernels, img, conv.weight[:, 8:], None, relu=True, channels_last=True, residual=fused)
+            del img
+        else:
+            # The image's channels-last copy is a temporary: gone before the peak of this sum.
+            fused += F.conv2d(self.image_branch(image.contiguous(memory_format=layout)), conv.weight[:, 8:], None, padding=1)
+            fused = self.fuse[2](bn(fused))
         # The 8 -> 1 residual conv: the fused kernel where loaded (oneDNN is slow with one output).
-        res = one_output_conv(kernels, self.fuse[2](bn(fused)), self.residual)
+        res = one_output_conv(kernels, fused, self.residual)
         norm_up = F.interpolate(norm, scale_factor=2, mode="nearest")[:, :, :h, :w]
         if norm_up.shape[2:] != (h, w):
             norm_up = F.interpolate(norm, size=(h, w), mode="nearest")
         return ((norm_up + res) * span + lo).contiguous()
+
+    def _planar(self, kernels: CpuKernels | None, image: torch.Tensor) -> bool:
+        """Whether the image branch and the image half of the fusion run on ``planar_conv``:
+        kernels loaded, autograd off, both BatchNorms folded."""
+        return (
+            kernels is not None
+            and not torch.is_grad_enabled()
+            and isinstance(self.image_branch[1], nn.Identity)
+            and isinstance(self.fuse[1], nn.Identity)
+            and planar_conv_applies(image, self.image_branch[0])
+        )
 
     def _upsample(self, x: torch.Tensor) -> torch.Tensor:
         """``depth_up`` (transposed conv, BN, ReLU); folded at CPU inference, one oneDNN call."""

@@ -44,26 +44,26 @@ class SourceFeatures:
 
     ``get(i, level)`` returns source i's feature at ``level``; ``release(level)`` drops what is
     kept for a level that is done (the coarse levels are finished before the finest starts).
-    ``channels_last``: the pyramid's layout (``FeaturePyramid.forward``).
+    ``kernels``: the fused CPU kernels the pyramid runs with (``FeaturePyramid.forward``).
     """
 
-    def __init__(self, fpn: nn.Module, images: torch.Tensor, mode: str, channels_last: bool = False) -> None:
+    def __init__(self, fpn: nn.Module, images: torch.Tensor, mode: str, kernels: CpuKernels | None = None) -> None:
         self._fpn = fpn
-        self._channels_last = channels_last
+        self._kernels = kernels
         self._images = images
         self._device = images.device
         self._mode = "cache" if mode == "offload" and images.device.type == "cpu" else mode
         self._kept: list[dict[int, torch.Tensor]] = []
         if self._mode in ("cache", "offload"):
             for i in range(images.shape[1] - 1):
-                feats = fpn(images[:, i + 1], channels_last)
+                feats = fpn(images[:, i + 1], kernels)
                 if self._mode == "offload":
                     feats = {lvl: f.to("cpu", non_blocking=True) for lvl, f in feats.items()}
                 self._kept.append(feats)
 
     def get(self, i: int, level: int) -> torch.Tensor:
         if self._mode == "recompute":
-            return self._fpn(self._images[:, i + 1], self._channels_last)[level]
+            return self._fpn(self._images[:, i + 1], self._kernels)[level]
         return self._kept[i][level].to(self._device, non_blocking=True)
 
     def release(self, level: int) -> None:
@@ -289,10 +289,9 @@ class ZipMVS(nn.Module):
         Ks = intrinsics.float()
 
         kernels = self._cpu_kernels(images)
-        # The fused sweep reads channels-last features: keep the pyramid's own layout for it.
-        channels_last = kernels is not None
-        ref_feats = self.fpn(images[:, 0], channels_last)
-        src_features = SourceFeatures(self.fpn, images, cfg.source_features, channels_last)
+        # With the kernels the pyramid keeps its own channels-last layout (what the fused sweep reads).
+        ref_feats = self.fpn(images[:, 0], kernels)
+        src_features = SourceFeatures(self.fpn, images, cfg.source_features, kernels)
         levels: dict[int, LevelOutput] = {}
 
         # Level 3: uniform inverse-depth sweep; view weights computed here and reused below.

@@ -44,3 +44,29 @@ __attribute__((always_inline)) static inline void store_interleaved(Vec* acc, fl
 #endif
 }
 
+
+// The inverse of store_interleaved: 16 channels-last voxels of CO channels (in[l * CO + o]) into
+// CO vectors of 16 lanes. Each round splits pairs of vectors into their even and odd lanes.
+template <int CO>
+__attribute__((always_inline)) static inline void load_deinterleaved(const float* in, Vec* out) {
+  for (int i = 0; i < CO; ++i) out[i] = load(in + i * kLanes);
+#if defined(__GNUC__) && !defined(__clang__)
+  typedef int Index __attribute__((vector_size(kLanes * sizeof(int))));
+  const Index even = {0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 26, 28, 30};
+  const Index odd = {1, 3, 5, 7, 9, 11, 13, 15, 17, 19, 21, 23, 25, 27, 29, 31};
+  for (int round = 1; round < CO; round *= 2) {
+    Vec next[CO];
+    for (int i = 0; i < CO / 2; ++i) {
+      next[i] = __builtin_shuffle(out[2 * i], out[2 * i + 1], even);
+      next[i + CO / 2] = __builtin_shuffle(out[2 * i], out[2 * i + 1], odd);
+    }
+    for (int i = 0; i < CO; ++i) out[i] = next[i];
+  }
+#else
+  float tmp[CO][kLanes];
+  for (int l = 0; l < kLanes; ++l) {
+    for (int o = 0; o < CO; ++o) tmp[o][l] = in[l * CO + o];
+  }
+  for (int o = 0; o < CO; ++o) out[o] = load(tmp[o]);
+#endif
+}
