@@ -78,16 +78,7 @@ __attribute__((always_inline)) inline void head_row(const float* const* rows, co
     if (x0 >= 1 && x0 + kLanes + 1 <= W) {
       head_chunk<C>(rows, kys, n, plane, x0, wt, res);
     } else {
-      // A chunk at an image border: copy its source span with the zero padding.
-      for (int i = 0; i < n; ++i) {
-        for (int c = 0; c < C; ++c) {
-          for (int j = 0; j < kLanes + 2; ++j) {
-            const int64_t xs = x0 - 1 + j;
-            edge[i][c][j] = (xs >= 0 && xs < W) ? rows[i][c * plane + xs] : 0.0f;
-          }
-        }
-        local[i] = edge[i][0];
-      }
+      pad_border_chunk<C>(rows, n, plane, x0, W, edge, local);  // a chunk at an image border
       head_chunk<C>(local, kys, n, kLanes + 2, 1, wt, res);
     }
     if (m == kLanes) {

@@ -106,16 +106,7 @@ __attribute__((always_inline)) inline void row_kernel(const float* const* rows, 
     if (x0 >= 1 && x0 + kLanes + 1 <= W) {
       chunk<CI, CO>(rows, taps, n, plane, x0, o.bias, acc);
     } else {
-      // A chunk at an image border: copy its source span with the zero padding.
-      for (int i = 0; i < n; ++i) {
-        for (int c = 0; c < CI; ++c) {
-          for (int j = 0; j < kLanes + 2; ++j) {
-            const int64_t xs = x0 - 1 + j;
-            edge[i][c][j] = (xs >= 0 && xs < W) ? rows[i][c * plane + xs] : 0.0f;
-          }
-        }
-        local[i] = edge[i][0];
-      }
+      pad_border_chunk<CI>(rows, n, plane, x0, W, edge, local);  // a chunk at an image border
       chunk<CI, CO>(local, taps, n, kLanes + 2, 1, o.bias, acc);
     }
     finish<CO>(acc, o, x0, m);

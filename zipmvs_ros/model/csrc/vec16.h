@@ -70,3 +70,21 @@ __attribute__((always_inline)) static inline void load_deinterleaved(const float
   for (int o = 0; o < CO; ++o) out[o] = load(tmp[o]);
 #endif
 }
+
+// A 16-voxel chunk at x0 that touches an image border: copies the span [x0 - 1, x0 + 16] of each
+// of n source rows' CI planes (row i's plane c at rows[i] + c * plane) into edge with the zero
+// padding, and points local[i] at the copies (their plane stride is kLanes + 2, x0 becomes 1).
+template <int CI>
+__attribute__((always_inline)) static inline void pad_border_chunk(const float* const* rows, int n, int64_t plane,
+                                                                  int64_t x0, int64_t W, float (*edge)[CI][kLanes + 2],
+                                                                  const float** local) {
+  for (int i = 0; i < n; ++i) {
+    for (int c = 0; c < CI; ++c) {
+      for (int j = 0; j < kLanes + 2; ++j) {
+        const int64_t xs = x0 - 1 + j;
+        edge[i][c][j] = (xs >= 0 && xs < W) ? rows[i][c * plane + xs] : 0.0f;
+      }
+    }
+    local[i] = edge[i][0];
+  }
+}
