@@ -10,11 +10,14 @@ from zipmvs_ros.core.memory import (
     MemoryPlanner,
     calibration_key,
     candidate_sizes,
+    coefficients_for,
     fit_coefficients,
     load_shipped_coefficients,
     measure_forward_mb,
 )
+from zipmvs_ros.model.bn_folding import fold_batchnorm
 from zipmvs_ros.model.config import ZipMVSConfig
+from zipmvs_ros.model.cpu_kernels import cpu_kernels_apply
 from zipmvs_ros.model.zipmvs import ZipMVS
 
 
@@ -53,12 +56,36 @@ def test_planner_picks_largest_fitting_and_refuses_too_small_budget() -> None:
 
 
 @pytest.mark.parametrize("mode", ["cache", "recompute"])
-def test_shipped_cpu_calibration_matches_measurement(mode: str) -> None:
-    coef = load_shipped_coefficients(calibration_key("cpu", "fp32", mode))
+@pytest.mark.parametrize("kernels", [False, True])
+def test_shipped_cpu_calibration_matches_measurement(mode: str, kernels: bool) -> None:
+    """Both paths DepthEstimator runs on the CPU: the standard ops and the fused kernels (whose
+    peaks are lower and barely grow with the views)."""
+    if kernels and not cpu_kernels_apply(torch.device("cpu"), "fp32"):
+        pytest.fail("the fused CPU kernels did not build (gcc and ninja are installed by make test)")
+    coef = load_shipped_coefficients(calibration_key("cpu", "fp32", mode, kernels=kernels))
     assert coef is not None, "zipmvs_ros/core/memory_calibration.json lacks this key"
     torch.manual_seed(0)
     model = ZipMVS(ZipMVSConfig(source_features=mode)).eval()
+    if kernels:
+        model = fold_batchnorm(model)  # what DepthEstimator runs
+        model.use_cpu_kernels = True
     for hw, views in (((256, 320), 3), ((384, 480), 4)):
         measured = measure_forward_mb(model, hw, views, torch.device("cpu"))
         predicted = coef.predict_mb(hw, views)
         assert abs(predicted - measured) <= 0.15 * measured, (hw, views, predicted, measured)
+
+
+def test_kernel_path_without_its_own_entry_falls_back_to_the_standard_ops(monkeypatch: pytest.MonkeyPatch) -> None:
+    from zipmvs_ros.core import memory
+
+    assert calibration_key("cpu", "fp32", "cache", kernels=True) == "cpu/fp32/cache/kernels"
+    assert calibration_key("cpu", "fp32", "cache", "onnxruntime", kernels=True) == "cpu/fp32/cache/onnxruntime"
+    eager = load_shipped_coefficients(calibration_key("cpu", "fp32", "cache"))
+    own = load_shipped_coefficients(calibration_key("cpu", "fp32", "cache", kernels=True))
+    assert eager is not None and own is not None and own != eager
+    assert coefficients_for("cpu", "fp32", "cache", kernels=True) == own
+    assert coefficients_for("cpu", "fp32", "cache", kernels=False) == eager
+    # A calibration file without the kernel entries (an older one, or a device calibrated by hand).
+    shipped = memory.load_shipped_coefficients
+    monkeypatch.setattr(memory, "load_shipped_coefficients", lambda key: None if key.endswith("/kernels") else shipped(key))
+    assert coefficients_for("cpu", "fp32", "cache", kernels=True) == eager

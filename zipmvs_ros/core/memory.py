@@ -48,10 +48,16 @@ class MemoryCoefficients:
         return self.a * pixels + self.b * pixels * (n_views - 1) + self.c
 
 
-def calibration_key(device: str | torch.device, dtype: str, source_features: str, backend: str = "torch") -> str:
-    """Key of a coefficient set, e.g. 'cpu/fp32/cache' (torch) or 'cpu/fp32/cache/onnxruntime'."""
+def calibration_key(
+    device: str | torch.device, dtype: str, source_features: str, backend: str = "torch", kernels: bool = False
+) -> str:
+    """Key of a coefficient set: 'cpu/fp32/cache' (torch with standard ops), 'cpu/fp32/cache/kernels'
+    (torch with the fused CPU kernels, model/cpu_kernels.py, whose peaks are lower) or
+    'cpu/fp32/cache/onnxruntime'."""
     key = f"{torch.device(device).type}/{dtype}/{source_features}"
-    return key if backend == "torch" else f"{key}/{backend}"
+    if backend != "torch":
+        return f"{key}/{backend}"
+    return f"{key}/kernels" if kernels else key
 
 
 def fit_coefficients(samples: Sequence[tuple[int, int, int, float]]) -> MemoryCoefficients:
@@ -70,6 +76,17 @@ def fit_coefficients(samples: Sequence[tuple[int, int, int, float]]) -> MemoryCo
         a, c = coef
         b = 0.0
     return MemoryCoefficients(float(a), float(max(b, 0.0)), float(c))
+
+
+def coefficients_for(
+    device: str | torch.device, dtype: str, source_features: str, backend: str = "torch", kernels: bool = False
+) -> MemoryCoefficients | None:
+    """The shipped coefficients for this configuration; for the kernel path without its own entry,
+    those of the standard ops (which peak higher: the cap then errs on the safe side)."""
+    coef = load_shipped_coefficients(calibration_key(device, dtype, source_features, backend, kernels))
+    if coef is None and kernels:
+        coef = load_shipped_coefficients(calibration_key(device, dtype, source_features, backend))
+    return coef
 
 
 def load_shipped_coefficients(key: str, path: str | Path | None = None) -> MemoryCoefficients | None:

@@ -18,7 +18,7 @@ import torch
 from zipmvs_ros.core.camera import scale_intrinsics
 from zipmvs_ros.errors import ConfigError, InputError, MemoryBudgetError
 from zipmvs_ros.core.frame import Frame
-from zipmvs_ros.core.memory import MemoryCoefficients, MemoryPlanner, calibrate, calibration_key, load_shipped_coefficients
+from zipmvs_ros.core.memory import MemoryCoefficients, MemoryPlanner, calibrate, calibration_key, coefficients_for
 from zipmvs_ros.core.memory_probe import measure_peak
 from zipmvs_ros.core.onnx_backend import BACKENDS, OnnxRuntimeNetwork, measure_rss_peak_mb, read_sidecar
 from zipmvs_ros.model.bn_folding import fold_batchnorm
@@ -146,9 +146,10 @@ class DepthEstimator:
             self._sessions[self._fixed_spec] = OnnxRuntimeNetwork.from_file(onnx_path, threads, self.device)
             if self.inference_hw is None:
                 self.inference_hw = (self._fixed_spec.height, self._fixed_spec.width)
-        key = calibration_key(self.device, dtype, model.config.source_features, backend)
+        kernels = self.model.use_cpu_kernels
+        key = calibration_key(self.device, dtype, model.config.source_features, backend, kernels)
         if coefficients is None:
-            coefficients = load_shipped_coefficients(key)
+            coefficients = coefficients_for(self.device, dtype, model.config.source_features, backend, kernels)
         if coefficients is None:
             if not calibrate_if_missing or backend != "torch":
                 raise ConfigError(f"no memory calibration for {key}; run zipmvs-bench --calibrate")

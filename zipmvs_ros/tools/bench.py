@@ -33,8 +33,8 @@ from zipmvs_ros.core.frame import Frame
 from zipmvs_ros.core.memory import (
     MemoryCoefficients,
     calibration_key,
+    coefficients_for,
     fit_coefficients,
-    load_shipped_coefficients,
     measure_forward_mb,
     relative_error,
 )
@@ -245,14 +245,19 @@ def onnxruntime_forward_mb(model: ZipMVS, hw: tuple[int, int], views: int, devic
 def run_calibration(
     model: ZipMVS, device: torch.device, dtypes: list[str], out: Path, sizes: list[tuple[int, int]], backend: str = "torch"
 ) -> dict[str, Any]:
+    """Fit the memory model of ``backend`` (a bench backend: "torch" with the fused CPU kernels
+    where they apply, "torch-eager" without, "onnxruntime") and write/merge it into ``out``."""
     table = json.loads(out.read_text()) if out.is_file() else {}
+    runtime = _runtime(backend)
     for dtype in dtypes:
-        if backend == "onnxruntime":
+        kernels = backend == "torch" and cpu_kernels_apply(device, dtype)
+        if runtime == "onnxruntime":
             samples = [(h, w, n, onnxruntime_forward_mb(model, (h, w), n, device)) for h, w in sizes for n in (2, 5)]
         else:
+            model.use_cpu_kernels = kernels
             samples = [(h, w, n, measure_forward_mb(model, (h, w), n, device, dtype)) for h, w in sizes for n in (2, 5)]
         coef = fit_coefficients(samples)
-        key = calibration_key(device, dtype, model.config.source_features, backend)
+        key = calibration_key(device, dtype, model.config.source_features, runtime, kernels)
         table[key] = {"a": coef.a, "b": coef.b, "c": coef.c, "samples": samples, "hardware": hardware(device), "torch": torch.__version__}
         LOG.info("%s: a=%.4g b=%.4g c=%.2f", key, coef.a, coef.b, coef.c)
     out.write_text(json.dumps(table, indent=1) + "\n")
@@ -284,7 +289,7 @@ def main(argv: list[str] | None = None) -> int:
         if unknown:
             return fail(f"--backend must be a comma list of {', '.join(BENCH_BACKENDS)}, got {sorted(unknown)}")
         if args.calibrate is not None:
-            for backend in dict.fromkeys(_runtime(b) for b in backends):
+            for backend in dict.fromkeys(backends):
                 run_calibration(model, device, dtypes, args.calibrate, args.calib_sizes, backend)
             print(f"wrote memory calibration to {args.calibrate}")
             return 0
@@ -293,7 +298,8 @@ def main(argv: list[str] | None = None) -> int:
             for hw in args.sizes:
                 for views in args.views:
                     for backend in backends:
-                        coef = load_shipped_coefficients(calibration_key(device, dtype, model.config.source_features, _runtime(backend)))
+                        kernels = backend == "torch" and cpu_kernels_apply(device, dtype)
+                        coef = coefficients_for(device, dtype, model.config.source_features, _runtime(backend), kernels)
                         rec = bench_one(model, hw, views, dtype, device, args, coef, backend)
                         rec["hardware"] = hardware(device)
                         records.append(rec)
