@@ -33,39 +33,51 @@ struct Camera {
 // Projection of a run of n pixels under one hypothesis, branch-free so it vectorises: the four
 // bilinear corners' element offsets into the channels-last source (clamped into the image) and
 // their weights, zero for a corner outside the image or a point behind the camera. The float
-// operations are the eager path's (normalised grid, then grid_sample's un-normalisation).
+// operations are the eager path's (normalised grid, then grid_sample's un-normalisation). The
+// camera is copied into locals and the pointers are restrict: with the struct read through a
+// reference that might alias the outputs, GCC had kept this loop scalar.
 ZIPMVS_CLONES
-void project_run(const float* rx, const float* ry, const float* rz, const float* d, int n,
-                 const Camera& cam, int32_t* corner, float* weight) {
-  const float umax = static_cast<float>(cam.ws) + 1.0f, vmax = static_cast<float>(cam.hs) + 1.0f;
+void project_run(const float* __restrict rx, const float* __restrict ry, const float* __restrict rz,
+                 const float* __restrict d, int n, const Camera& cam, int32_t* __restrict corner,
+                 float* __restrict weight) {
+  const float ox = cam.ox, oy = cam.oy, oz = cam.oz, nx = cam.nx, ny = cam.ny, wx = cam.wx, wy = cam.wy;
+  const float min_z = cam.min_z;
+  const int32_t ws = cam.ws, hs = cam.hs, channels = cam.channels;
+  const float umax = static_cast<float>(ws) + 1.0f, vmax = static_cast<float>(hs) + 1.0f;
   for (int q = 0; q < n; ++q) {
-    const float z = rz[q] * d[q] + cam.oz;
-    const bool front = z > cam.min_z;
+    const float z = rz[q] * d[q] + oz;
+    const bool front = z > min_z;
     const float zs = front ? z : 1.0f;
-    const float gx = (rx[q] * d[q] + cam.ox) / zs * cam.nx - 1.0f;
-    const float gy = (ry[q] * d[q] + cam.oy) / zs * cam.ny - 1.0f;
-    float u = (gx + 1.0f) / 2.0f * cam.wx;
-    float v = (gy + 1.0f) / 2.0f * cam.wy;
-    // Far outside (or NaN-free garbage behind the camera): pin to just outside the image.
-    u = u < -2.0f ? -2.0f : (u > umax ? umax : u);
-    v = v < -2.0f ? -2.0f : (v > vmax ? vmax : v);
+    const float gx = (rx[q] * d[q] + ox) / zs * nx - 1.0f;
+    const float gy = (ry[q] * d[q] + oy) / zs * ny - 1.0f;
+    float u = (gx + 1.0f) / 2.0f * wx;
+    float v = (gy + 1.0f) / 2.0f * wy;
+    // Far outside (or NaN-free garbage behind the camera): pin to just outside the image. Max,
+    // then min, as separate statements: the form GCC turns into vector max/min.
+    u = u > -2.0f ? u : -2.0f;
+    u = u < umax ? u : umax;
+    v = v > -2.0f ? v : -2.0f;
+    v = v < vmax ? v : vmax;
     const int32_t x0 = static_cast<int32_t>(u + 2.0f) - 2;  // floor for u >= -2
     const int32_t y0 = static_cast<int32_t>(v + 2.0f) - 2;
     const float ax = u - static_cast<float>(x0), ay = v - static_cast<float>(y0);
-    const bool in_x0 = x0 >= 0 && x0 < cam.ws, in_x1 = x0 + 1 >= 0 && x0 + 1 < cam.ws;
-    const bool in_y0 = y0 >= 0 && y0 < cam.hs, in_y1 = y0 + 1 >= 0 && y0 + 1 < cam.hs;
-    const int32_t cx0 = x0 < 0 ? 0 : (x0 >= cam.ws ? cam.ws - 1 : x0);
-    const int32_t cx1 = x0 + 1 < 0 ? 0 : (x0 + 1 >= cam.ws ? cam.ws - 1 : x0 + 1);
-    const int32_t cy0 = y0 < 0 ? 0 : (y0 >= cam.hs ? cam.hs - 1 : y0);
-    const int32_t cy1 = y0 + 1 < 0 ? 0 : (y0 + 1 >= cam.hs ? cam.hs - 1 : y0 + 1);
-    corner[0 * kPixelBlock + q] = (cy0 * cam.ws + cx0) * cam.channels;
-    corner[1 * kPixelBlock + q] = (cy0 * cam.ws + cx1) * cam.channels;
-    corner[2 * kPixelBlock + q] = (cy1 * cam.ws + cx0) * cam.channels;
-    corner[3 * kPixelBlock + q] = (cy1 * cam.ws + cx1) * cam.channels;
-    weight[0 * kPixelBlock + q] = (front && in_x0 && in_y0) ? (1.f - ax) * (1.f - ay) : 0.0f;
-    weight[1 * kPixelBlock + q] = (front && in_x1 && in_y0) ? ax * (1.f - ay) : 0.0f;
-    weight[2 * kPixelBlock + q] = (front && in_x0 && in_y1) ? (1.f - ax) * ay : 0.0f;
-    weight[3 * kPixelBlock + q] = (front && in_x1 && in_y1) ? ax * ay : 0.0f;
+    const int32_t x1 = x0 + 1, y1 = y0 + 1;
+    // Bitwise & on the conditions: && would branch (short-circuit) and keep the loop scalar.
+    const bool in_x0 = (x0 >= 0) & (x0 < ws), in_x1 = (x1 >= 0) & (x1 < ws);
+    const bool in_y0 = (y0 >= 0) & (y0 < hs), in_y1 = (y1 >= 0) & (y1 < hs);
+    int32_t cx0 = x0 > 0 ? x0 : 0, cx1 = x1 > 0 ? x1 : 0, cy0 = y0 > 0 ? y0 : 0, cy1 = y1 > 0 ? y1 : 0;
+    cx0 = cx0 < ws - 1 ? cx0 : ws - 1;
+    cx1 = cx1 < ws - 1 ? cx1 : ws - 1;
+    cy0 = cy0 < hs - 1 ? cy0 : hs - 1;
+    cy1 = cy1 < hs - 1 ? cy1 : hs - 1;
+    corner[0 * kPixelBlock + q] = (cy0 * ws + cx0) * channels;
+    corner[1 * kPixelBlock + q] = (cy0 * ws + cx1) * channels;
+    corner[2 * kPixelBlock + q] = (cy1 * ws + cx0) * channels;
+    corner[3 * kPixelBlock + q] = (cy1 * ws + cx1) * channels;
+    weight[0 * kPixelBlock + q] = (front & in_x0 & in_y0) ? (1.f - ax) * (1.f - ay) : 0.0f;
+    weight[1 * kPixelBlock + q] = (front & in_x1 & in_y0) ? ax * (1.f - ay) : 0.0f;
+    weight[2 * kPixelBlock + q] = (front & in_x0 & in_y1) ? (1.f - ax) * ay : 0.0f;
+    weight[3 * kPixelBlock + q] = (front & in_x1 & in_y1) ? ax * ay : 0.0f;
   }
 }
 
