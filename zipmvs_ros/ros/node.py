@@ -53,6 +53,7 @@ from zipmvs_ros.errors import InputError, ZipMVSError
 from zipmvs_ros.core.frame import Frame
 from zipmvs_ros.core.frame_sync import FrameSync, ImageEvent
 from zipmvs_ros.core.fusion import DepthView, fuse_view
+from zipmvs_ros.core.heap import retain_freed_memory
 from zipmvs_ros.core.keyframes import KeyframeBuffer, Reason, view_score
 from zipmvs_ros.core.poses import AddResult, camera_pose
 from zipmvs_ros.core.rectify import CameraModel, UndistorterCache
@@ -704,6 +705,7 @@ def spin_node(make_node: Callable[[], Node], program: str, argv: list[str] | Non
     from zipmvs_ros.errors import ConfigError
 
     set_passive_openmp()  # before anything can start torch's threads
+    retain_freed_memory()  # forwards back to back reuse their freed pages (core/heap.py)
     logging.basicConfig(level=logging.INFO, format="[%(levelname)s] [%(name)s]: %(message)s", stream=sys.stderr)
     args = sys.argv if argv is None else [program, *argv]
     rclpy.init(args=args)  # installs SIGINT and SIGTERM handlers that shut the context down

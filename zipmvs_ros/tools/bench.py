@@ -49,6 +49,7 @@ from zipmvs_ros.model.export import ExportSpec
 from zipmvs_ros.model.inference import predict
 from zipmvs_ros.model.zipmvs import ZipMVS
 from zipmvs_ros.tools.cli_common import fail, parse_int_list, setup_logging
+from zipmvs_ros.core.heap import retain_freed_memory
 
 LOG = logging.getLogger("zipmvs.bench")
 # "torch" is what DepthEstimator runs (the fused CPU kernels on the CPU in fp32); "torch-eager"
@@ -267,6 +268,7 @@ def run_calibration(
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     setup_logging(args.verbose)
+    retain_freed_memory()  # forwards back to back reuse their freed pages (core/heap.py)
     try:
         device = torch.device(args.device)
         if device.type == "cuda" and not torch.cuda.is_available():

@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from zipmvs_ros.tools.cli_common import parse_size, setup_logging
+from zipmvs_ros.core.heap import retain_freed_memory
 
 LOG = logging.getLogger("zipmvs.bench_node")
 NS = "/zipmvs"
@@ -298,6 +299,7 @@ def format_report(r: BenchReport) -> str:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     setup_logging(args.verbose)
+    retain_freed_memory()  # forwards back to back reuse their freed pages (core/heap.py)
     if not args.duration > 0 or not args.rate > 0:
         print("zipmvs-bench-node: error: --duration and --rate must be > 0", file=sys.stderr)
         return 2

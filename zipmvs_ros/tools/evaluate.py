@@ -53,6 +53,7 @@ from zipmvs_ros.data.training_set import find_scenes
 from zipmvs_ros.data.view_set import ViewSet
 from zipmvs_ros.tools.cli_common import fail, parse_size, setup_logging
 from zipmvs_ros.training.metrics import THRESHOLDS, depth_metrics
+from zipmvs_ros.core.heap import retain_freed_memory
 
 LOG = logging.getLogger("zipmvs.eval")
 FAMILY_CHOICES: tuple[str, ...] = FAMILIES + ("mixed", "all")
@@ -447,6 +448,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     _check_args(parser, args)
     setup_logging(args.verbose)
+    retain_freed_memory()  # forwards back to back reuse their freed pages (core/heap.py)
     try:
         summary = run(args)
     except ZipMVSError as exc:

@@ -33,6 +33,7 @@ from zipmvs_ros.core.preview import compose_preview, depth_panel, map_panel, sav
 from zipmvs_ros.data.middlebury import MiddleburySet, load_set, project
 from zipmvs_ros.tools.cli_common import fail, parse_size, setup_logging
 from zipmvs_ros.tools.evaluate import json_safe
+from zipmvs_ros.core.heap import retain_freed_memory
 
 LOG = logging.getLogger("zipmvs.middlebury")
 SET_FOLDERS: dict[str, str] = {"temple": "templeSparseRing", "dino": "dinoSparseRing"}
@@ -187,6 +188,7 @@ def run(args: argparse.Namespace) -> list[dict[str, Any]]:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     setup_logging(args.verbose)
+    retain_freed_memory()  # forwards back to back reuse their freed pages (core/heap.py)
     try:
         records = run(args)
     except ZipMVSError as exc:

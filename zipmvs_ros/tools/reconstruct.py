@@ -30,6 +30,7 @@ import numpy as np
 
 from zipmvs_ros.errors import InputError, ZipMVSError
 from zipmvs_ros.tools.cli_common import setup_logging
+from zipmvs_ros.core.heap import retain_freed_memory
 
 LOG = logging.getLogger("zipmvs.reconstruct")
 
@@ -278,6 +279,7 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point of zipmvs-reconstruct. Returns the exit status (0 ok, 1 error, 2 usage, 130 interrupt)."""
     args = build_parser().parse_args(argv)
     setup_logging(args.verbose)
+    retain_freed_memory()  # forwards back to back reuse their freed pages (core/heap.py)
     # OpenMP threads that spin while waiting make a 2-thread forward 10-30x slower when another
     # process keeps the cores busy (measured here: 14 s instead of 0.4 s at 256x320). Sleeping
     # waits cost next to nothing on an idle machine. Takes effect only before torch is loaded;
