@@ -1,5 +1,5 @@
 #!/bin/sh
-# Mixed run 6 (started 2026-12-15 at the end of session 5, meant to be resumed by later sessions):
+# Mixed run 6 (started 2026-12-15 at the end of session 5 at step 0, stopped at 2,150, resumed and finished by session 6 at 18:22):
 # data-parallel over 2 local processes (1 torch thread + 1 data worker each, batch 4 = 2 per rank),
 # from the session-5 shipped weights (commit e01ca81, mixed 5's step 7,000), mixed 5's data and
 # recipe, 7,000 steps (the learning rate decays from step 3,500), seed 10. Resumable: re-running
