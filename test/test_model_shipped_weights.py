@@ -19,14 +19,15 @@ from zipmvs_ros.training.metrics import depth_metrics
 HW = (128, 160)
 VIEWS = 5
 SEED = HELDOUT_SEEDS[1]  #: one fixed held-out scene per family
-# shipped weights (zipmvs.pt of session 5: mixed run 5's step 7,000, BatchNorm re-estimated;
-# 2026-12-15), measured at 128x160, 5 views, seed HELDOUT_SEEDS[1]:
-#   space abs_rel 0.059, within 5 % 0.547; ground 0.219, 0.392; object 0.035, 0.820
-#   (session 4: space 0.073, 0.453; ground 0.197, 0.415; object 0.036, 0.789;
+# shipped weights (zipmvs.pt of session 6: the midpoint of session 5's weights and mixed run 6's
+# step 6,500, BatchNorm re-estimated; 2026-12-15), measured at 128x160, 5 views, seed HELDOUT_SEEDS[1]:
+#   space abs_rel 0.052, within 5 % 0.583; ground 0.198, 0.374; object 0.034, 0.820
+#   (session 5: space 0.059, 0.547; ground 0.219, 0.392; object 0.035, 0.820;
+#   session 4: space 0.073, 0.453; ground 0.197, 0.415; object 0.036, 0.789;
 #   session 3: space 0.080, 0.351; ground 0.183, 0.365; object 0.034, 0.823)
-MAX_ABS_REL = {"space": 0.08, "ground": 0.25, "object": 0.05}
-MIN_WITHIN_5PCT = {"space": 0.48, "ground": 0.35, "object": 0.75}
-#: abs rel must be at most this share of a constant guess (the bracket's midpoint); measured 0.09 / 0.27 / 0.10
+MAX_ABS_REL = {"space": 0.07, "ground": 0.25, "object": 0.05}
+MIN_WITHIN_5PCT = {"space": 0.52, "ground": 0.35, "object": 0.75}
+#: abs rel must be at most this share of a constant guess (the bracket's midpoint); measured 0.08 / 0.25 / 0.10
 MAX_RATIO_TO_CONSTANT = 0.4
 
 
@@ -89,10 +90,10 @@ def _shipped_metrics(vs) -> dict[str, float]:  # type: ignore[no-untyped-def]
 
 #: A Middlebury 2014 validation scene (never trained on), two views at its native size.
 MIDDLEBURY_SCENE = "Adirondack"
-# measured with the shipped weights (2026-12-15, session 5): within 2 % 0.784, abs rel 0.029
-# (session 4: 0.779, 0.031; session 3: 0.767, 0.032; session 2: 0.706, 0.038; synthetic-only
+# measured with the shipped weights (2026-12-15, session 6): within 2 % 0.791, abs rel 0.029
+# (session 5: 0.784, 0.029; session 4: 0.779, 0.031; session 3: 0.767, 0.032; session 2: 0.706, 0.038; synthetic-only
 # weights: 0.539, 0.070)
-MIDDLEBURY_MIN_WITHIN_2PCT = 0.74
+MIDDLEBURY_MIN_WITHIN_2PCT = 0.76
 MIDDLEBURY_MAX_ABS_REL = 0.04
 
 
@@ -111,8 +112,8 @@ def test_middlebury_validation_scene_floor(shared_data) -> None:  # type: ignore
 
 #: A 7-Scenes reference of the held-back block (never trained on), 5 views at 640x480.
 SEVENSCENES_POSITION = 470
-# measured with the shipped weights (2026-12-15, session 5): abs rel 0.081, within 5 % 0.390
-# (session 4: 0.078, 0.420; session 3: 0.080, 0.424)
+# measured with the shipped weights (2026-12-15, session 6): abs rel 0.082, within 5 % 0.387
+# (session 5: 0.081, 0.390; session 4: 0.078, 0.420; session 3: 0.080, 0.424)
 SEVENSCENES_MAX_ABS_REL = 0.10
 SEVENSCENES_MIN_WITHIN_5PCT = 0.35
 
