@@ -1,7 +1,7 @@
 #!/bin/sh
 # Mixed run 7 (started 2026-12-15 at the end of session 6, meant to be resumed by later sessions):
 # mixed 6's data and recipe (data-parallel over 2 local processes, 1 torch thread + 1 data worker
-# each, batch 4 = 2 per rank), from the session-6 shipped weights, with half the peak learning
+# each, batch 4 = 2 per rank), from the session-6 shipped weights (commit b3c5657), with half the peak learning
 # rate (1.5e-4 instead of 3e-4: in mixed 5 and 6 the validation score fell 2-5 points during the
 # 3e-4 phase before the decays recovered it), 7,000 steps (the rate decays from step 3,500),
 # seed 11. Resumable: re-running resumes runs/mixed7/checkpoint.pt, or, on a machine without
@@ -9,7 +9,7 @@
 cd "$(dirname "$0")/../../.."
 export OMP_WAIT_POLICY=PASSIVE
 mkdir -p runs/mixed7
-[ -f runs/mixed7/init.pt ] || cp docs/training/mixed7/init.pt runs/mixed7/init.pt
+[ -f runs/mixed7/init.pt ] || git show b3c5657:zipmvs_ros/weights/zipmvs.pt > runs/mixed7/init.pt
 if [ ! -f runs/mixed7/checkpoint.pt ] && [ -f docs/training/mixed7/checkpoint.pt ]; then
   for f in checkpoint.pt best.pt best.json train_log.jsonl val_log.jsonl; do
     [ -f docs/training/mixed7/$f ] && cp docs/training/mixed7/$f runs/mixed7/$f
