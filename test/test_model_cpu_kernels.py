@@ -133,7 +133,7 @@ def test_gds_head_kernel_equals_the_head(kernels: ck.CpuKernels, hidden: int, b:
     planes = torch.randn(hidden, b, h, w)
     with torch.inference_mode():
         expected = head(planes.transpose(0, 1))
-        got = ck.fused_gds_head(kernels, planes, layers)
+        got = ck.fused_gds_head(kernels, planes, ck.gds_head_weights(layers))
     assert got.shape == (b, 2, h, w) and got.is_contiguous()
     torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-5)
 

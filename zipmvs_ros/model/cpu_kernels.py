@@ -258,28 +258,37 @@ def gds_head_layers(head: torch.nn.Module, hidden: int) -> tuple[torch.nn.Conv2d
     return c1, c2, c3
 
 
-def fused_gds_head(
-    kernels: CpuKernels, planes: torch.Tensor, layers: tuple[torch.nn.Conv2d, torch.nn.Conv2d, torch.nn.Conv2d]
-) -> torch.Tensor:
-    """The GDS depth head on the GRU's hidden planes, one pass.
+def gds_head_weights(layers: tuple[torch.nn.Conv2d, torch.nn.Conv2d, torch.nn.Conv2d]) -> tuple[torch.Tensor, ...]:
+    """The head's weights in ``gds_head``'s layout, prepared once per forward for every direction.
 
     Args:
-        planes: (hd, B, H, W) hidden state (``fused_gru``'s rows viewed so).
         layers: from ``gds_head_layers``.
 
     Returns:
-        (B, 2, H, W) contiguous, ``head(planes.transpose(0, 1))``.
+        (w1 (3, 3, hd, 8) as (ky, kx, c, o), b1 (8), w2 (8, 8), b2 (8), w3 (2, 8), b3 (2)), contiguous float32.
     """
     c1, c2, c3 = layers
-    return kernels.gds_head(
-        planes.float().contiguous(),
-        c1.weight.permute(2, 3, 1, 0).float().contiguous(),  # (ky, kx, c, o)
+    return (
+        c1.weight.permute(2, 3, 1, 0).float().contiguous(),
         c1.bias.float().contiguous(),
         c2.weight[:, :, 0, 0].float().contiguous(),
         c2.bias.float().contiguous(),
         c3.weight[:, :, 0, 0].float().contiguous(),
         c3.bias.float().contiguous(),
     )
+
+
+def fused_gds_head(kernels: CpuKernels, planes: torch.Tensor, weights: tuple[torch.Tensor, ...]) -> torch.Tensor:
+    """The GDS depth head on the GRU's hidden planes, one pass.
+
+    Args:
+        planes: (hd, B, H, W) hidden state (``fused_gru``'s rows viewed so).
+        weights: from ``gds_head_weights``.
+
+    Returns:
+        (B, 2, H, W) contiguous, ``head(planes.transpose(0, 1))``.
+    """
+    return kernels.gds_head(planes.float().contiguous(), *weights)
 
 
 def one_channel_conv_applies(x: torch.Tensor, layer: torch.nn.Module) -> bool:
@@ -390,10 +399,22 @@ def planar_conv(
     return out[:, :, 0] if x.dim() == 4 else out
 
 
+def planar_block_applies(kernels: CpuKernels | None, x: torch.Tensor, block: torch.nn.Sequential) -> bool:
+    """Whether ``planar_conv`` may run a Conv-BN-ReLU block (``ConvBnReLU`` / ``ConvBnReLU3d``) on
+    ``x``: kernels loaded, autograd off, the BatchNorm folded (an Identity) and a conv the kernel
+    accepts."""
+    return (
+        kernels is not None
+        and not torch.is_grad_enabled()
+        and isinstance(block[1], torch.nn.Identity)
+        and planar_conv_applies(x, block[0])
+    )
+
+
 def one_input_block(kernels: CpuKernels | None, x: torch.Tensor, block: torch.nn.Sequential) -> torch.Tensor:
     """A Conv-BN-ReLU block (``ConvBnReLU`` / ``ConvBnReLU3d``) on a one-channel input, the output
-    channels-last on the CPU: the ``planar_conv`` kernel where it applies (loaded, autograd
-    off, the BatchNorm folded), else the block itself (oneDNN's fused call when folded).
+    channels-last on the CPU: the ``planar_conv`` kernel where it applies
+    (``planar_block_applies``), else the block itself (oneDNN's fused call when folded).
 
     Args:
         x: (B, 1, H, W) or (B, 1, D, H, W).
@@ -401,18 +422,16 @@ def one_input_block(kernels: CpuKernels | None, x: torch.Tensor, block: torch.nn
     Returns:
         (B, C_out, H, W) or (B, C_out, D, H, W); channels-last (-3d) on the CPU, else contiguous.
     """
-    conv, norm = block[0], block[1]
-    folded = isinstance(norm, torch.nn.Identity)
-    if kernels is not None and folded and not torch.is_grad_enabled() and planar_conv_applies(x, conv):
+    conv = block[0]
+    if planar_block_applies(kernels, x, block):
         return planar_conv(kernels, x, conv.weight, conv.bias, relu=True, channels_last=True)
-    if folded and onednn_fused.applies(x, block):
+    if isinstance(block[1], torch.nn.Identity) and onednn_fused.applies(x, block):
         y = onednn_fused.conv(x, conv, relu=True)
     else:
         y = block(x)
     if y.device.type != "cpu":
         return y.contiguous()
     return y.contiguous(memory_format=torch.channels_last if y.dim() == 4 else torch.channels_last_3d)
-
 
 def view_weight_layers(net: torch.nn.Module) -> tuple[torch.nn.Conv2d, torch.nn.Conv2d, torch.nn.Conv2d] | None:
     """The three 1x1 convs of a BatchNorm-folded ``ViewWeightNet`` (conv, Identity, ReLU, conv,

@@ -5,7 +5,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from zipmvs_ros.model.cpu_kernels import CpuKernels, planar_conv, planar_conv_applies
+from zipmvs_ros.model.cpu_kernels import CpuKernels, planar_block_applies, planar_conv
 from zipmvs_ros.model.layers import ConvBnReLU
 
 
@@ -75,12 +75,8 @@ class FeaturePyramid(nn.Module):
         CPU. With the kernels and folded BatchNorms: 3 -> 8 from the image's planes into planes,
         then 8 -> 8 into channels-last (oneDNN runs 3- and 8-channel layers at half its rate)."""
         first, second = self.stem[0], self.stem[1]
-        if (
-            kernels is not None
-            and not torch.is_grad_enabled()
-            and all(isinstance(block[1], nn.Identity) for block in (first, second))
-            and planar_conv_applies(image, first[0])
-        ):
+        # The second block (8 -> 8 by construction) needs only its BatchNorm folded too.
+        if planar_block_applies(kernels, image, first) and isinstance(second[1], nn.Identity):
             x = planar_conv(kernels, image, first[0].weight, first[0].bias, relu=True, channels_last=False)
             return planar_conv(kernels, x, second[0].weight, second[0].bias, relu=True, channels_last=True)
         if image.device.type == "cpu":

@@ -35,6 +35,7 @@ from zipmvs_ros.model.cpu_kernels import (
     fused_gds_head,
     fused_gru,
     gds_head_layers,
+    gds_head_weights,
 )
 
 
@@ -163,6 +164,7 @@ class DepthSpeculator(nn.Module):
             kernels is not None and not torch.is_grad_enabled() and hd <= GRU_MAX_HIDDEN and self.samples <= GRU_MAX_SAMPLES
         )
         head_layers = gds_head_layers(self.head, hd) if use_kernel else None
+        head_weights = gds_head_weights(head_layers) if head_layers is not None else None
         if not use_kernel:
             ys, xs = torch.meshgrid(
                 torch.arange(h, device=feature.device, dtype=feature.dtype),
@@ -178,8 +180,8 @@ class DepthSpeculator(nn.Module):
                 outer = self._outer_offsets(learned, k)
                 rows = fused_gru(kernels, fx_init, fx_gates, w_init_d, w_gate_d, w_h_zr, w_h_c, norm_depth, outer, self.fractions)
                 planes = rows.view(hd, b, h, w)
-                if head_layers is not None:
-                    outs.append(fused_gds_head(kernels, planes, head_layers))
+                if head_weights is not None:
+                    outs.append(fused_gds_head(kernels, planes, head_weights))
                     continue
                 hid_map = planes.transpose(0, 1).contiguous(memory_format=layout)
             else:

@@ -6,7 +6,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from zipmvs_ros.model import onednn_fused
-from zipmvs_ros.model.cpu_kernels import CpuKernels, one_input_block, one_output_conv, planar_conv, planar_conv_applies
+from zipmvs_ros.model.cpu_kernels import CpuKernels, one_input_block, one_output_conv, planar_block_applies, planar_conv
 from zipmvs_ros.model.layers import ConvBnReLU
 
 
@@ -61,7 +61,7 @@ class DepthRefinement(nn.Module):
         conv, bn = self.fuse[0], self.fuse[1]
         fused = F.conv2d(up, conv.weight[:, :8], conv.bias, padding=1)
         del up
-        if self._planar(kernels, image):
+        if planar_block_applies(kernels, image, self.image_branch) and isinstance(bn, nn.Identity):
             # The image's planes straight into the 3 -> 8 and 8 -> 8 kernels (oneDNN runs 3- and
             # 8-channel layers at half its rate); the second adds the up-branch half and the ReLU.
             branch = self.image_branch[0]
@@ -78,17 +78,6 @@ class DepthRefinement(nn.Module):
         if norm_up.shape[2:] != (h, w):
             norm_up = F.interpolate(norm, size=(h, w), mode="nearest")
         return ((norm_up + res) * span + lo).contiguous()
-
-    def _planar(self, kernels: CpuKernels | None, image: torch.Tensor) -> bool:
-        """Whether the image branch and the image half of the fusion run on ``planar_conv``:
-        kernels loaded, autograd off, both BatchNorms folded."""
-        return (
-            kernels is not None
-            and not torch.is_grad_enabled()
-            and isinstance(self.image_branch[1], nn.Identity)
-            and isinstance(self.fuse[1], nn.Identity)
-            and planar_conv_applies(image, self.image_branch[0])
-        )
 
     def _upsample(self, x: torch.Tensor) -> torch.Tensor:
         """``depth_up`` (transposed conv, BN, ReLU); folded at CPU inference, one oneDNN call."""

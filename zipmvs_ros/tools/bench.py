@@ -63,6 +63,11 @@ def _runtime(backend: str) -> str:
     return "torch" if backend == "torch-eager" else backend
 
 
+def _runs_kernels(backend: str, device: torch.device, dtype: str) -> bool:
+    """Whether bench backend ``backend`` runs the fused CPU kernels here ("torch" where they apply)."""
+    return backend == "torch" and cpu_kernels_apply(device, dtype)
+
+
 def parse_sizes(text: str) -> list[tuple[int, int]]:
     out = []
     for part in text.split(","):
@@ -134,7 +139,7 @@ def _callable(
 ) -> tuple[Callable[[], Any], bool]:
     """One forward of ``backend`` (onnxruntime: a fresh session, exported in memory), and whether
     it runs the fused CPU kernels."""
-    kernels = backend == "torch"
+    kernels = _runs_kernels(backend, device, dtype)
     if pipeline:
         est = DepthEstimator(
             model, device, dtype, inference_hw=hw, coefficients=coefficients or MemoryCoefficients(0, 0, 0),
@@ -147,13 +152,12 @@ def _callable(
     if backend == "onnxruntime":
         net = OnnxRuntimeNetwork.from_model(model, ExportSpec(hw[0], hw[1], views), device=device)
         return (lambda: net.run(*inputs)), False
-    use_kernels = kernels and cpu_kernels_apply(device, dtype)
 
     def forward() -> Any:
-        model.use_cpu_kernels = use_kernels
+        model.use_cpu_kernels = kernels
         return predict(model, *inputs, dtype=dtype)
 
-    return forward, use_kernels
+    return forward, kernels
 
 
 def bench_one(
@@ -251,7 +255,7 @@ def run_calibration(
     table = json.loads(out.read_text()) if out.is_file() else {}
     runtime = _runtime(backend)
     for dtype in dtypes:
-        kernels = backend == "torch" and cpu_kernels_apply(device, dtype)
+        kernels = _runs_kernels(backend, device, dtype)
         if runtime == "onnxruntime":
             samples = [(h, w, n, onnxruntime_forward_mb(model, (h, w), n, device)) for h, w in sizes for n in (2, 5)]
         else:
@@ -300,7 +304,7 @@ def main(argv: list[str] | None = None) -> int:
             for hw in args.sizes:
                 for views in args.views:
                     for backend in backends:
-                        kernels = backend == "torch" and cpu_kernels_apply(device, dtype)
+                        kernels = _runs_kernels(backend, device, dtype)
                         coef = coefficients_for(device, dtype, model.config.source_features, _runtime(backend), kernels)
                         rec = bench_one(model, hw, views, dtype, device, args, coef, backend)
                         rec["hardware"] = hardware(device)
