@@ -3,7 +3,9 @@
 Runs the network on Middlebury stereo scenes, 7-Scenes references (the held-back block) and/or
 synthetic validation scenes and prints :func:`training.speculator_report.speculator_report`
 per level (how far the speculation moves from its input depth, whether it lands nearer GT, how
-often it is the best hypothesis and how much probability the regulariser gives it).
+often it is the best hypothesis and how much probability the regulariser gives it), and the final
+depth's accuracy as trained against the same network with each speculation replaced by its input
+depth (what the learned speculation adds over a hypothesis at the previous estimate).
 
 Example:
     zipmvs-gds-report --middlebury ../shared/data/middlebury_eval3_q --scenes Adirondack,Pipes,Vintage
@@ -71,11 +73,16 @@ def main(argv: list[str] | None = None) -> int:
         return fail(str(exc))
     if args.json is not None:
         args.json.write_text(json.dumps(report, indent=2) + "\n")
-    for level, stats in report.items():
+    for level in ("level2", "level1"):
+        stats = report[level]
         print(f"{level}: moved {100 * stats['moved']:.2f} % (median), abs rel spec {stats['spec_abs_rel']:.4f} vs input "
               f"{stats['input_abs_rel']:.4f}, spec closer {100 * stats['spec_closer']:.1f} %, spec is the nearest "
               f"hypothesis on {100 * stats['spec_nearest']:.1f} % (random: {100 / stats['hypotheses']:.0f} %), "
               f"probability on spec {stats['spec_probability']:.3f}")
+    final = report["final"]
+    print(f"final depth: within 2 % {100 * final['within_2pct']:.1f} % (speculation replaced by its input depth: "
+          f"{100 * final['within_2pct_input_copy']:.1f} %), abs rel {final['abs_rel']:.4f} "
+          f"({final['abs_rel_input_copy']:.4f})")
     return 0
 
 

@@ -9,10 +9,17 @@ For levels 2 and 1, on valid GT pixels (at the level's resolution, nearest-resam
 * ``spec_nearest``: share of pixels where the speculative hypothesis is the nearest of the level's
   hypotheses to GT (1 / n_hypotheses if it were a random one of them);
 * ``spec_probability``: mean probability the regulariser gives the speculative hypothesis.
+
+And end to end (``"final"``): the full-resolution output's abs rel and share within 2 % of GT, as
+trained and with every GDS module's speculation replaced by its input depth
+(:func:`speculation_replaced_by_input`: the fifth hypothesis is then a copy of the upsampled
+previous depth, everything else unchanged). The difference is what the *learned* speculation adds
+over a hypothesis placed at the previous estimate.
 """
 from __future__ import annotations
 
-from typing import Iterable
+from contextlib import contextmanager
+from typing import Iterable, Iterator
 
 import numpy as np
 import torch
@@ -22,6 +29,31 @@ from zipmvs_ros.errors import ConfigError
 from zipmvs_ros.model.zipmvs import ZipMVS
 
 _KEYS = ("moved", "spec_abs_rel", "input_abs_rel", "spec_closer", "spec_nearest", "spec_probability")
+
+
+@contextmanager
+def speculation_replaced_by_input(model: ZipMVS) -> Iterator[None]:
+    """Within the block, each GDS module's speculative depth is its input depth (the previous
+    level's upsampled depth); candidates and direction probabilities are left as computed.
+    Forward hooks, removed on exit."""
+
+    def copy_input(_module: torch.nn.Module, args: tuple[torch.Tensor, ...], output: tuple[torch.Tensor, ...]) -> tuple[torch.Tensor, ...]:
+        return (args[1],) + tuple(output[1:])
+
+    handles = [module.register_forward_hook(copy_input) for module in model.gds.values()]
+    try:
+        yield
+    finally:
+        for handle in handles:
+            handle.remove()
+
+
+def _final_errors(depth: torch.Tensor, gt: torch.Tensor) -> np.ndarray:
+    """(n,) relative errors of the (1, 1, H, W) output on the valid pixels of (1, H, W) GT."""
+    pred = depth[:, 0].cpu().double()
+    gt = gt.cpu().double()
+    valid = torch.isfinite(gt) & (gt > 0)
+    return ((pred - gt).abs() / gt.clamp_min(1e-9))[valid].numpy()
 
 
 def _level_stats(level_out: object, depth_up: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor) -> dict[str, list[np.ndarray]]:
@@ -48,16 +80,22 @@ def speculator_report(model: ZipMVS, samples: Iterable[dict[str, torch.Tensor]],
 
     Returns:
         {"level2": {...}, "level1": {...}} with the keys of the module docstring, plus
-        "hypotheses" (per-pixel hypothesis count) and "pixels".
+        "hypotheses" (per-pixel hypothesis count) and "pixels"; "final": abs_rel, within_2pct,
+        abs_rel_input_copy, within_2pct_input_copy and pixels (full resolution).
     """
     if not model.config.use_gds:
         raise ConfigError("the model has no GDS (use_gds=False)")
     model.eval()
     pooled: dict[int, dict[str, list[np.ndarray]]] = {2: {k: [] for k in _KEYS}, 1: {k: [] for k in _KEYS}}
+    final: dict[str, list[np.ndarray]] = {"learned": [], "input_copy": []}
     with torch.inference_mode():
         for sample in samples:
             batch = {k: v.unsqueeze(0).to(device) for k, v in sample.items()}
-            out = model(batch["images"], batch["intrinsics"], batch["world_T_cam"].double(), batch["depth_min"], batch["depth_max"])
+            inputs = (batch["images"], batch["intrinsics"], batch["world_T_cam"].double(), batch["depth_min"], batch["depth_max"])
+            out = model(*inputs)
+            final["learned"].append(_final_errors(out.depth, batch["depth_gt"]))
+            with speculation_replaced_by_input(model):
+                final["input_copy"].append(_final_errors(model(*inputs).depth, batch["depth_gt"]))
             for level in (2, 1):
                 lvl = out.levels[level]
                 size = tuple(lvl.depth.shape[2:])
@@ -77,4 +115,13 @@ def speculator_report(model: ZipMVS, samples: Iterable[dict[str, torch.Tensor]],
         entry["hypotheses"] = float(model.config.hypotheses_at(level))
         entry["pixels"] = float(arrays["moved"].size)
         report[f"level{level}"] = entry
+    # Not empty: a sample without valid GT pixels at all levels raised above.
+    learned, copied = (np.concatenate(final[k]) for k in ("learned", "input_copy"))
+    report["final"] = {
+        "abs_rel": float(learned.mean()),
+        "within_2pct": float((learned < 0.02).mean()),
+        "abs_rel_input_copy": float(copied.mean()),
+        "within_2pct_input_copy": float((copied < 0.02).mean()),
+        "pixels": float(learned.size),
+    }
     return report
