@@ -101,3 +101,23 @@ def test_batchnorm_recalibration_pools_the_sources(tmp_path: Path) -> None:
     assert bn.momentum == 0.1  # restored
     assert int(bn.num_batches_tracked) > 0 and not torch.allclose(bn.running_mean, torch.zeros_like(bn.running_mean))
     assert all(torch.equal(v, params[k]) for k, v in trainer.model.named_parameters())
+
+
+def test_a_training_set_smaller_than_a_batch_still_trains(tmp_path: Path) -> None:
+    """One scene to fine-tune on, batch 2: batches are drawn with replacement (drop_last would
+    give empty epochs and a loop that never trains); an empty set is a clear error."""
+    import pytest
+
+    from zipmvs_ros.errors import ConfigError
+    from zipmvs_ros.training.trainer import make_loader
+
+    torch.set_num_threads(1)
+    one = _items([5], 2)
+    settings = TrainSettings(steps=2, batch_size=2, lr=1e-3, workers=0, checkpoint_every=10, validate_every=10)
+    batch = next(iter(make_loader(one, settings, 0)))
+    assert batch["images"].shape[0] == 2
+    trainer = Trainer(tmp_path / "run", one, None, settings)
+    trainer.run(progress=False)
+    assert trainer.step == 2
+    with pytest.raises(ConfigError, match="empty"):
+        make_loader([], settings, 0)

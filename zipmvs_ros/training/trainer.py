@@ -14,7 +14,7 @@ from typing import Any, Iterator
 
 import numpy as np
 import torch
-from torch.utils.data import ConcatDataset, DataLoader, Dataset
+from torch.utils.data import ConcatDataset, DataLoader, Dataset, RandomSampler
 
 from zipmvs_ros.errors import CheckpointError, ConfigError
 from zipmvs_ros.data.training_set import MixedBatchSampler
@@ -100,7 +100,12 @@ def evaluate_dataset(model: ZipMVS, dataset: Dataset, device: torch.device, conf
 
 def _infinite(loader: DataLoader) -> Iterator[dict[str, torch.Tensor]]:
     while True:
-        yield from loader
+        empty = True
+        for batch in loader:
+            empty = False
+            yield batch
+        if empty:  # would spin forever re-opening the loader
+            raise ConfigError("the training loader yields no batch: the training set is empty")
 
 
 def selection_score(metrics: dict[str, dict[str, float]]) -> float:
@@ -119,7 +124,8 @@ def make_loader(dataset: Dataset, settings: TrainSettings, start_step: int, seed
                 workers: int | None = None) -> DataLoader:
     """The training batches from ``start_step`` on: one source per batch with
     ``settings.part_weights`` over a ConcatDataset (:class:`MixedBatchSampler`), else shuffled
-    batches; deterministic per (seed + seed_offset, start_step)."""
+    batches (drawn with replacement when the set is smaller than a batch); deterministic per
+    (seed + seed_offset, start_step)."""
     s = settings
     n_workers = s.workers if workers is None else workers
     common: dict[str, Any] = {"num_workers": n_workers, "persistent_workers": n_workers > 0}
@@ -128,7 +134,14 @@ def make_loader(dataset: Dataset, settings: TrainSettings, start_step: int, seed
         sizes = [len(d) for d in dataset.datasets]  # type: ignore[arg-type]
         sampler = MixedBatchSampler(sizes, s.part_weights, s.batch_size, seed=seed, start=start_step)
         return DataLoader(dataset, batch_sampler=sampler, **common)
+    if len(dataset) == 0:  # type: ignore[arg-type]
+        raise ConfigError("the training set is empty")
     gen = torch.Generator().manual_seed(seed + start_step)
+    if len(dataset) < s.batch_size:  # type: ignore[arg-type]
+        # Fewer samples than a batch (one scene to fine-tune on): draw with replacement; each draw
+        # is its own random crop and augmentation, so repeats are not copies.
+        sampler = RandomSampler(dataset, replacement=True, num_samples=s.batch_size, generator=gen)
+        return DataLoader(dataset, batch_size=s.batch_size, sampler=sampler, drop_last=True, **common)
     return DataLoader(dataset, batch_size=s.batch_size, shuffle=True, drop_last=True, generator=gen, **common)
 
 
