@@ -80,6 +80,22 @@ class TestFramesToItem:
         src = s.frames[0].depth_gt
         assert set(np.round(d[d > 0], 4)).issubset(set(np.round(src[np.isfinite(src)], 4)))  # nearest: no blending
 
+    def test_view_sets_at_the_pipelines_size(self) -> None:
+        """Validation view sets can be brought to the size DepthEstimator runs them at (the
+        planner's first candidate: rounded down to a multiple of 8), K scaled with them."""
+        from zipmvs_ros.core.memory import candidate_sizes
+        from zipmvs_ros.data.training_set import ViewSetDataset, inference_size
+        from zipmvs_ros.data.view_set import ViewSet
+
+        s = make_sample(6, "object", (37, 50), 2)
+        vs = ViewSet(key="test/odd", dataset="middlebury", group="odd", frames=s.frames, depth_min=s.depth_min, depth_max=s.depth_max)
+        assert inference_size((37, 50)) == candidate_sizes((37, 50))[0] == (32, 48)
+        native, aligned = ViewSetDataset([vs])[0], ViewSetDataset([vs], at_inference_size=True)[0]
+        _check_item(native, 2, (37, 50))
+        _check_item(aligned, 2, (32, 48))
+        np.testing.assert_allclose(aligned["intrinsics"][0].numpy(), scale_intrinsics(s.frames[0].K, (37, 50), (32, 48)),
+                                   rtol=1e-6)
+
     def test_needs_two_frames(self) -> None:
         s = make_sample(5, "object", (16, 16), 2)
         with pytest.raises(InputError, match="at least one source"):

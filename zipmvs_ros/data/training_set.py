@@ -173,14 +173,32 @@ class MVSNetDataset(Dataset):
         return frames_to_item(frames, d_min, d_max, self.hw)
 
 
-class ViewSetDataset(Dataset):
-    """Full-size samples of fixed view sets (e.g. Middlebury stereo pairs), kept in memory."""
+def inference_size(hw: tuple[int, int]) -> tuple[int, int]:
+    """The size :class:`core.pipeline.DepthEstimator` runs an image of ``hw`` at without a memory
+    cap: ``hw`` rounded down to a multiple of :data:`core.memory.SIZE_STEP`."""
+    from zipmvs_ros.core.memory import candidate_sizes
 
-    def __init__(self, view_sets: Sequence[ViewSet]) -> None:
+    return candidate_sizes(hw)[0]
+
+
+class ViewSetDataset(Dataset):
+    """Full-size samples of fixed view sets (e.g. Middlebury stereo pairs), kept in memory.
+
+    Args:
+        view_sets: the view sets, reference first in each.
+        at_inference_size: resize each sample to :func:`inference_size` of its reference (for
+            validation: the network then sees what the pipeline gives it; at a size that is not a
+            multiple of 8 the pyramid's resampling costs up to several points on some scenes).
+    """
+
+    def __init__(self, view_sets: Sequence[ViewSet], at_inference_size: bool = False) -> None:
         if not view_sets:
             raise ConfigError("ViewSetDataset needs at least one view set")
         self.keys = [vs.key for vs in view_sets]
-        self.items = [frames_to_item(vs.frames, vs.depth_min, vs.depth_max) for vs in view_sets]
+        self.items = [
+            frames_to_item(vs.frames, vs.depth_min, vs.depth_max, inference_size(vs.frames[0].hw) if at_inference_size else None)
+            for vs in view_sets
+        ]
 
     def __len__(self) -> int:
         return len(self.items)

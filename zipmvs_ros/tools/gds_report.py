@@ -21,7 +21,7 @@ from typing import Iterator
 import torch
 
 from zipmvs_ros.data import middlebury_stereo
-from zipmvs_ros.data.training_set import SyntheticMVSDataset, frames_to_item
+from zipmvs_ros.data.training_set import SyntheticMVSDataset, frames_to_item, inference_size
 from zipmvs_ros.errors import ZipMVSError
 from zipmvs_ros.model.checkpoint import load_model
 from zipmvs_ros.tools.cli_common import fail, parse_size, setup_logging
@@ -50,10 +50,10 @@ def build_parser() -> argparse.ArgumentParser:
 def _samples(args: argparse.Namespace) -> Iterator[dict[str, torch.Tensor]]:
     if args.middlebury is not None:
         for vs in middlebury_stereo.load_scenes(args.middlebury, [n for n in args.scenes.split(",") if n] or None):
-            yield frames_to_item(vs.frames, vs.depth_min, vs.depth_max)
+            yield frames_to_item(vs.frames, vs.depth_min, vs.depth_max, inference_size(vs.frames[0].hw))
     if args.sevenscenes is not None:
         for vs in sevenscenes_cases(args.sevenscenes, args.sevenscenes_frames, 5):
-            yield frames_to_item(vs.frames, vs.depth_min, vs.depth_max)
+            yield frames_to_item(vs.frames, vs.depth_min, vs.depth_max, inference_size(vs.frames[0].hw))
     if args.synthetic > 0:
         ds = SyntheticMVSDataset(range(VALIDATION_SEED_START, VALIDATION_SEED_START + args.synthetic), "mixed", args.size, 5)
         for i in range(len(ds)):

@@ -170,7 +170,7 @@ def build_datasets(args: argparse.Namespace) -> TrainingData:
             raise ConfigError("every Middlebury scene is held back for validation")
         parts.append(("middlebury", _wrap(ViewSetDataset(middlebury_stereo.load_scenes(args.middlebury, train_names)), args)))
         if held:
-            val["middlebury"] = ViewSetDataset(middlebury_stereo.load_scenes(args.middlebury, held))
+            val["middlebury"] = ViewSetDataset(middlebury_stereo.load_scenes(args.middlebury, held), at_inference_size=True)
     if args.sevenscenes is not None:
         n_frames = len(open_sequence(args.sevenscenes).numbers)
         train_pos, val_pos = split_positions(n_frames)
