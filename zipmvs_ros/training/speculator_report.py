@@ -115,7 +115,7 @@ def speculator_report(model: ZipMVS, samples: Iterable[dict[str, torch.Tensor]],
         entry["hypotheses"] = float(model.config.hypotheses_at(level))
         entry["pixels"] = float(arrays["moved"].size)
         report[f"level{level}"] = entry
-    # Not empty: a sample without valid GT pixels at all levels raised above.
+    # Not empty: samples without any valid GT pixel raised ConfigError above.
     learned, copied = (np.concatenate(final[k]) for k in ("learned", "input_copy"))
     report["final"] = {
         "abs_rel": float(learned.mean()),
