@@ -58,6 +58,16 @@ def test_train_validate_export_and_resume(tmp_path: Path) -> None:
     assert again.step == 2 and again.best_score == best["score"]
     again.run(progress=False)
     assert again.step == 3
+    # A run stopped between checkpoints logged steps it trains again on resume: those records
+    # are dropped, so the logs hold each step once.
+    log = tmp_path / "run" / "train_log.jsonl"
+    log.write_text(log.read_text() + json.dumps({"step": 4, "loss": 1.0}) + "\n" + json.dumps({"step": 5, "loss": 1.0}) + "\n")
+    resumed = Trainer(tmp_path / "run", train, val, TrainSettings(steps=4, batch_size=2, lr=1e-3, workers=0,
+                                                                 checkpoint_every=1, validate_every=10, part_weights=(1.0, 1.0)))
+    assert resumed.step == 3
+    assert [json.loads(line)["step"] for line in log.read_text().splitlines()] == [1, 2, 3]
+    resumed.run(progress=False)
+    assert [json.loads(line)["step"] for line in log.read_text().splitlines()] == [1, 2, 3, 4]
 
 
 def test_ablation_initialises_from_full_weights(tmp_path: Path) -> None:

@@ -108,6 +108,22 @@ def _infinite(loader: DataLoader) -> Iterator[dict[str, torch.Tensor]]:
             raise ConfigError("the training loader yields no batch: the training set is empty")
 
 
+def _drop_records_after(log_path: Path, step: int) -> None:
+    """Remove the records of steps after ``step`` from a JSON-lines log: a run stopped between two
+    checkpoints logged steps it will train again when resumed. Rewritten atomically; a missing
+    log is left missing."""
+    if not log_path.is_file():
+        return
+    lines = log_path.read_text(encoding="utf-8").splitlines()
+    kept = [line for line in lines if line.strip() and json.loads(line).get("step", 0) <= step]
+    if len(kept) == len(lines):
+        return
+    tmp = log_path.with_suffix(log_path.suffix + ".tmp")
+    tmp.write_text("".join(line + "\n" for line in kept), encoding="utf-8")
+    os.replace(tmp, log_path)
+    LOG.info("%s: dropped %d records after step %d (resumed there)", log_path.name, len(lines) - len(kept), step)
+
+
 def selection_score(metrics: dict[str, dict[str, float]]) -> float:
     """The number the best weights are chosen by: mean "within 2 %" share over validation sets."""
     values = [m["within_2pct"] for m in metrics.values() if math.isfinite(m.get("within_2pct", float("nan")))]
@@ -223,6 +239,9 @@ class Trainer:
         ckpt = self.run_dir / "checkpoint.pt"
         if ckpt.is_file():
             self._resume(ckpt)
+            if self.rank == 0:
+                for name in ("train_log.jsonl", "val_log.jsonl"):
+                    _drop_records_after(self.run_dir / name, self.step)
         elif init_weights is not None:
             self._initialise(init_weights)
         if self.world > 1:
