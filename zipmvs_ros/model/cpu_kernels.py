@@ -433,6 +433,7 @@ def one_input_block(kernels: CpuKernels | None, x: torch.Tensor, block: torch.nn
         return y.contiguous()
     return y.contiguous(memory_format=torch.channels_last if y.dim() == 4 else torch.channels_last_3d)
 
+
 def view_weight_layers(net: torch.nn.Module) -> tuple[torch.nn.Conv2d, torch.nn.Conv2d, torch.nn.Conv2d] | None:
     """The three 1x1 convs of a BatchNorm-folded ``ViewWeightNet`` (conv, Identity, ReLU, conv,
     Identity, ReLU, conv), or None when its layers are not that (not folded, other shapes)."""

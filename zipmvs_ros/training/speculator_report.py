@@ -26,6 +26,7 @@ import torch
 from torch.nn import functional as F
 
 from zipmvs_ros.errors import ConfigError
+from zipmvs_ros.training.metrics import depth_metrics
 from zipmvs_ros.model.zipmvs import ZipMVS
 
 _KEYS = ("moved", "spec_abs_rel", "input_abs_rel", "spec_closer", "spec_nearest", "spec_probability")
@@ -48,12 +49,9 @@ def speculation_replaced_by_input(model: ZipMVS) -> Iterator[None]:
             handle.remove()
 
 
-def _final_errors(depth: torch.Tensor, gt: torch.Tensor) -> np.ndarray:
-    """(n,) relative errors of the (1, 1, H, W) output on the valid pixels of (1, H, W) GT."""
-    pred = depth[:, 0].cpu().double()
-    gt = gt.cpu().double()
-    valid = torch.isfinite(gt) & (gt > 0)
-    return ((pred - gt).abs() / gt.clamp_min(1e-9))[valid].numpy()
+def _flat(depth: torch.Tensor) -> np.ndarray:
+    """(n,) float64 pixels of a (1, ..., H, W) depth map, for pooling over samples."""
+    return depth.detach().cpu().double().numpy().ravel()
 
 
 def _level_stats(level_out: object, depth_up: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor) -> dict[str, list[np.ndarray]]:
@@ -87,15 +85,16 @@ def speculator_report(model: ZipMVS, samples: Iterable[dict[str, torch.Tensor]],
         raise ConfigError("the model has no GDS (use_gds=False)")
     model.eval()
     pooled: dict[int, dict[str, list[np.ndarray]]] = {2: {k: [] for k in _KEYS}, 1: {k: [] for k in _KEYS}}
-    final: dict[str, list[np.ndarray]] = {"learned": [], "input_copy": []}
+    final: dict[str, list[np.ndarray]] = {"learned": [], "input_copy": [], "gt": []}
     with torch.inference_mode():
         for sample in samples:
             batch = {k: v.unsqueeze(0).to(device) for k, v in sample.items()}
             inputs = (batch["images"], batch["intrinsics"], batch["world_T_cam"].double(), batch["depth_min"], batch["depth_max"])
             out = model(*inputs)
-            final["learned"].append(_final_errors(out.depth, batch["depth_gt"]))
+            final["gt"].append(_flat(batch["depth_gt"]))
+            final["learned"].append(_flat(out.depth))
             with speculation_replaced_by_input(model):
-                final["input_copy"].append(_final_errors(model(*inputs).depth, batch["depth_gt"]))
+                final["input_copy"].append(_flat(model(*inputs).depth))
             for level in (2, 1):
                 lvl = out.levels[level]
                 size = tuple(lvl.depth.shape[2:])
@@ -115,13 +114,14 @@ def speculator_report(model: ZipMVS, samples: Iterable[dict[str, torch.Tensor]],
         entry["hypotheses"] = float(model.config.hypotheses_at(level))
         entry["pixels"] = float(arrays["moved"].size)
         report[f"level{level}"] = entry
-    # Not empty: samples without any valid GT pixel raised ConfigError above.
-    learned, copied = (np.concatenate(final[k]) for k in ("learned", "input_copy"))
+    # Pooled over the samples' pixels, as ``trainer.evaluate_dataset`` scores a validation set.
+    gt = np.concatenate(final["gt"])
+    learned, copied = (depth_metrics(np.concatenate(final[k]), gt) for k in ("learned", "input_copy"))
     report["final"] = {
-        "abs_rel": float(learned.mean()),
-        "within_2pct": float((learned < 0.02).mean()),
-        "abs_rel_input_copy": float(copied.mean()),
-        "within_2pct_input_copy": float((copied < 0.02).mean()),
-        "pixels": float(learned.size),
+        "abs_rel": learned["abs_rel"],
+        "within_2pct": learned["within_2pct"],
+        "abs_rel_input_copy": copied["abs_rel"],
+        "within_2pct_input_copy": copied["within_2pct"],
+        "pixels": float(learned["n_valid"]),
     }
     return report

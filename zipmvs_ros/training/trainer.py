@@ -99,13 +99,9 @@ def evaluate_dataset(model: ZipMVS, dataset: Dataset, device: torch.device, conf
 
 
 def _infinite(loader: DataLoader) -> Iterator[dict[str, torch.Tensor]]:
+    # Never empty: make_loader refuses an empty set and draws a small one with replacement.
     while True:
-        empty = True
-        for batch in loader:
-            empty = False
-            yield batch
-        if empty:  # would spin forever re-opening the loader
-            raise ConfigError("the training loader yields no batch: the training set is empty")
+        yield from loader
 
 
 def _drop_records_after(log_path: Path, step: int) -> None:
