@@ -74,15 +74,19 @@ def test_averaged_gradients_equal_the_global_batch_gradient(tmp_path: Path) -> N
     averaged = torch.load(out)
     whole = _gradients(_model(), _batch([11, 12]))
     assert set(averaged) == set(whole)
-    # Float sums in another order: each tensor agrees to 1e-4 of its own norm (measured: ~1e-7),
-    # except tensors whose gradient is zero up to rounding (a softmax's bias; zero-initialised
-    # last layers), which agree in absolute terms.
+    # Float sums in another order: each tensor agrees to 1e-4 of its own norm plus a rounding
+    # floor of 1e-7 of the largest gradient norm. The floor matters for gradients that are sums
+    # with heavy cancellation (a BatchNorm bias behind a residual sum): their rounding error
+    # follows the size of the terms, not of the result (measured on an AMD EPYC: 1.1e-7 on a
+    # norm of 1e-3, largest norm ~9). A wrong average (a sum, one rank's gradient) is off by
+    # the order of the norm itself. Tensors whose gradient is zero up to rounding (a softmax's
+    # bias; zero-initialised last layers) agree in absolute terms.
     scale = max(float(g.norm()) for g in whole.values())
     checked = 0
     for name, g in whole.items():
         diff = float((averaged[name] - g).norm())
         if float(g.norm()) > 1e-6 * scale:
-            assert diff <= 1e-4 * float(g.norm()), (name, diff, float(g.norm()))
+            assert diff <= 1e-4 * float(g.norm()) + 1e-7 * scale, (name, diff, float(g.norm()))
             checked += 1
         else:
             assert diff <= 1e-7 * scale, (name, diff)
