@@ -19,17 +19,18 @@ from zipmvs_ros.training.metrics import depth_metrics
 HW = (128, 160)
 VIEWS = 5
 SEED = HELDOUT_SEEDS[1]  #: one fixed held-out scene per family
-# shipped weights (zipmvs.pt of session 7: the midpoint of session 6's weights and the soup of mixed
-# run 7's steps 6,000-7,000, BatchNorm re-estimated; 2026-12-15), measured at 128x160, 5 views, seed
-# HELDOUT_SEEDS[1]:
-#   space abs_rel 0.052, within 5 % 0.573; ground 0.189, 0.412; object 0.036, 0.826
-#   (session 6: space 0.052, 0.583; ground 0.198, 0.374; object 0.034, 0.820;
+# shipped weights (zipmvs.pt of session 8: the midpoint of session 7's weights and the soup of the
+# 192x256-window run's steps 1,600-2,400, BatchNorm re-estimated; 2026-12-18), measured at 128x160,
+# 5 views, seed HELDOUT_SEEDS[1]:
+#   space abs_rel 0.051, within 5 % 0.589; ground 0.196, 0.441; object 0.035, 0.824
+#   (session 7: space 0.052, 0.573; ground 0.189, 0.412; object 0.036, 0.826;
+#   session 6: space 0.052, 0.583; ground 0.198, 0.374; object 0.034, 0.820;
 #   session 5: space 0.059, 0.547; ground 0.219, 0.392; object 0.035, 0.820;
 #   session 4: space 0.073, 0.453; ground 0.197, 0.415; object 0.036, 0.789;
 #   session 3: space 0.080, 0.351; ground 0.183, 0.365; object 0.034, 0.823)
 MAX_ABS_REL = {"space": 0.07, "ground": 0.25, "object": 0.05}
-MIN_WITHIN_5PCT = {"space": 0.52, "ground": 0.37, "object": 0.75}
-#: abs rel must be at most this share of a constant guess (the bracket's midpoint); measured 0.08 / 0.24 / 0.11
+MIN_WITHIN_5PCT = {"space": 0.55, "ground": 0.40, "object": 0.75}
+#: abs rel must be at most this share of a constant guess (the bracket's midpoint); measured 0.07 / 0.25 / 0.10
 MAX_RATIO_TO_CONSTANT = 0.4
 
 
@@ -92,10 +93,10 @@ def _shipped_metrics(vs) -> dict[str, float]:  # type: ignore[no-untyped-def]
 
 #: A Middlebury 2014 validation scene (never trained on), two views at its native size.
 MIDDLEBURY_SCENE = "Adirondack"
-# measured with the shipped weights (2026-12-15, session 7): within 2 % 0.803, abs rel 0.028
-# (session 6: 0.791, 0.029; session 5: 0.784, 0.029; session 4: 0.779, 0.031; session 3: 0.767, 0.032; session 2: 0.706, 0.038; synthetic-only
+# measured with the shipped weights (2026-12-18, session 8): within 2 % 0.806, abs rel 0.028
+# (session 7: 0.803, 0.028; session 6: 0.791, 0.029; session 5: 0.784, 0.029; session 4: 0.779, 0.031; session 3: 0.767, 0.032; session 2: 0.706, 0.038; synthetic-only
 # weights: 0.539, 0.070)
-MIDDLEBURY_MIN_WITHIN_2PCT = 0.78
+MIDDLEBURY_MIN_WITHIN_2PCT = 0.79
 MIDDLEBURY_MAX_ABS_REL = 0.04
 
 
@@ -114,10 +115,10 @@ def test_middlebury_validation_scene_floor(shared_data) -> None:  # type: ignore
 
 #: A 7-Scenes reference of the held-back block (never trained on), 5 views at 640x480.
 SEVENSCENES_POSITION = 470
-# measured with the shipped weights (2026-12-15, session 7): abs rel 0.080, within 5 % 0.399
-# (session 6: 0.082, 0.387; session 5: 0.081, 0.390; session 4: 0.078, 0.420; session 3: 0.080, 0.424)
+# measured with the shipped weights (2026-12-18, session 8): abs rel 0.078, within 5 % 0.411
+# (session 7: 0.080, 0.399; session 6: 0.082, 0.387; session 5: 0.081, 0.390; session 4: 0.078, 0.420; session 3: 0.080, 0.424)
 SEVENSCENES_MAX_ABS_REL = 0.10
-SEVENSCENES_MIN_WITHIN_5PCT = 0.36
+SEVENSCENES_MIN_WITHIN_5PCT = 0.38
 
 
 def test_sevenscenes_validation_frame_floor(shared_data) -> None:  # type: ignore[no-untyped-def]
