@@ -54,6 +54,7 @@ setup(
             "zipmvs-middlebury-demo = zipmvs_ros.tools.middlebury_demo:main",
             "zipmvs-eval = zipmvs_ros.tools.evaluate:main",
             "zipmvs-gds-report = zipmvs_ros.tools.gds_report:main",
+            "zipmvs-precision-report = zipmvs_ros.tools.precision_report:main",
             "zipmvs-interpolate = zipmvs_ros.tools.interpolate:main",
             "zipmvs-make-bag = zipmvs_ros.tools.make_bag:main",
             "zipmvs-replay = zipmvs_ros.tools.replay:main",

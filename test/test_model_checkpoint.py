@@ -53,3 +53,24 @@ def test_not_a_checkpoint(tmp_path: Path) -> None:
         read_checkpoint(bad)
     with pytest.raises(CheckpointError, match="does not exist"):
         read_checkpoint(tmp_path / "missing.pt")
+
+
+def test_widened_regulariser_starts_as_the_checkpoint_and_reads_the_offsets() -> None:
+    from zipmvs_ros.model.checkpoint import widen_input_channels
+
+    torch.manual_seed(0)
+    old = ZipMVS().eval()
+    new = ZipMVS(ZipMVSConfig(hypothesis_offsets=True)).eval()
+    state = widen_input_channels(old.state_dict(), new.state_dict())
+    new.load_state_dict(state, strict=True)
+    for level in ("1", "2"):
+        assert new.regularizers[level].enc0[0].weight.shape[1] == 2
+        assert torch.count_nonzero(new.regularizers[level].enc0[0].weight[:, 1]) == 0
+    assert new.regularizers["3"].enc0[0].weight.shape[1] == 1  # level 3 has no centre
+    b = make_inputs(1, 3, 64, 64)
+    with torch.no_grad():
+        assert torch.equal(old(*b).depth, new(*b).depth)
+        new.regularizers["1"].enc0[0].weight[:, 1] = 0.5
+        assert not torch.allclose(old(*b).depth, new(*b).depth)
+    # The widening leaves everything else alone and does not modify its input.
+    assert old.state_dict()["regularizers.1.enc0.0.weight"].shape[1] == 1

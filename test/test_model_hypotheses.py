@@ -85,3 +85,20 @@ def test_fixed_spacing_is_a_uniform_band_independent_of_confidence() -> None:
     inv = 1.0 / hyp_lo[0, :, 0, 0]
     step = 0.05 * (1.0 - 0.1) * 2.0 / 3.0  # theta * (1/d_min - 1/d_max) * (2 / (n - 1))
     assert torch.allclose(inv[:-1] - inv[1:], torch.full((3,), -step), atol=1e-6)
+
+
+def test_hypothesis_offsets_are_the_ddr_coefficients_times_the_cd_offsets() -> None:
+    torch.manual_seed(0)
+    ddr = DifferentiableDepthRange(4, 0.05, 0.5, 5.0).eval()
+    depth_up = torch.full((1, 1, 6, 7), 3.0) + torch.rand(1, 1, 6, 7)
+    conf = torch.rand(1, 1, 6, 7)
+    d_min, d_max = torch.tensor([1.0]), torch.tensor([20.0])
+    with torch.no_grad():
+        hyp, coeff = ddr(depth_up, conf, d_min, d_max)
+        offsets = ddr.offsets_of(hyp, depth_up, d_min, d_max)
+    assert offsets.shape == (1, 1, 4, 6, 7)
+    expected = coeff * ddr.offsets.reshape(1, -1, 1, 1)  # A_l * o_s, in units of theta (1/d_min - 1/d_max)
+    assert torch.allclose(offsets[:, 0], expected, atol=1e-4)
+    # A hypothesis far outside the interval is clamped to +-2 zeta_max.
+    far = ddr.offsets_of(torch.full((1, 1, 6, 7), 19.9), torch.full((1, 1, 6, 7), 1.01), d_min, d_max)
+    assert torch.all(far == -10.0)

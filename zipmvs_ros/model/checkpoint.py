@@ -107,6 +107,33 @@ def load_model(
     return model.to(device).eval()
 
 
+def widen_input_channels(state: dict[str, torch.Tensor], target: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """Fit convolution weights to a model whose same layers read more input channels.
+
+    A weight of ``state`` shaped (C_out, C_in, k...) whose ``target`` counterpart is
+    (C_out, C_in + extra, k...) is copied into the first C_in input channels and zero on the
+    others, so the widened network computes exactly what the checkpoint's did (e.g. the
+    regularisers of levels 2 and 1 with ``hypothesis_offsets`` on). Every other entry is kept.
+
+    Args:
+        state: checkpoint state dict; target: the new model's state dict (shapes only).
+
+    Returns:
+        a new dict (the input is not modified).
+    """
+    out = dict(state)
+    for key, value in state.items():
+        want = target.get(key)
+        if want is None or want.shape == value.shape or value.dim() < 3 or want.dim() != value.dim():
+            continue
+        if want.shape[0] == value.shape[0] and want.shape[2:] == value.shape[2:] and want.shape[1] > value.shape[1]:
+            wide = torch.zeros(want.shape, dtype=value.dtype)
+            wide[:, : value.shape[1]] = value
+            out[key] = wide
+            LOG.info("%s widened from %d to %d input channels (new ones start at zero)", key, value.shape[1], want.shape[1])
+    return out
+
+
 def default_weights_path() -> Path:
     """Path of the weights shipped inside the package (zipmvs_ros/weights/)."""
     path = Path(str(resources.files("zipmvs_ros") / "weights" / DEFAULT_WEIGHTS))

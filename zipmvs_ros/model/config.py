@@ -37,6 +37,12 @@ class ZipMVSConfig:
     ddr_spacing: str = "adaptive"
     zeta_min: float = 0.5
     zeta_max: float = 5.0
+    # Levels 2 and 1: give the regulariser, beside the cost, each hypothesis's inverse-depth
+    # offset from the level's centre in units of the level's base interval (A_l * o_s for the DDR
+    # hypotheses, wherever the GDS one falls). The 5 hypotheses are unevenly and per-pixel
+    # spaced, so without it the 3D U-Net sees costs at sorted slots whose depths it cannot know
+    # (docs/precision.md). False: the paper's cost-only input.
+    hypothesis_offsets: bool = False
     # GDS: directions and radius (pixels at that level) at levels 2, 1; samples per direction.
     use_gds: bool = True
     gds_directions: tuple[int, int] = (8, 4)

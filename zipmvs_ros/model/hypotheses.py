@@ -118,3 +118,24 @@ class DifferentiableDepthRange(nn.Module):
         inv = inv_center + theta * (inv_near - inv_far) * coeff * offsets
         inv = torch.maximum(torch.minimum(inv, inv_near), inv_far)
         return 1.0 / inv, coeff
+
+    def offsets_of(
+        self, hypotheses: torch.Tensor, depth_up: torch.Tensor, d_min: torch.Tensor, d_max: torch.Tensor
+    ) -> torch.Tensor:
+        """Each hypothesis's inverse-depth offset from the centre in units of the base interval.
+
+        (1/d_j - 1/U(D_{l+1})) / (|theta_l| (1/d_min - 1/d_max)): A_l * o_s for the DDR
+        hypotheses, the speculated depth's own offset for GDS's. The scale is not differentiated
+        (it only normalises an input); values are clamped to +-2 zeta_max.
+
+        Args:
+            hypotheses: (B, D, H, W) depths; depth_up: (B, 1, H, W) the centre; d_min, d_max: (B,).
+
+        Returns:
+            (B, 1, D, H, W) offsets, a channel to concatenate to the cost volume.
+        """
+        theta = self.theta.detach().abs() if self.spacing == "adaptive" else torch.tensor(self.theta_init)
+        unit = theta.to(hypotheses.dtype).clamp_min(1e-6) * (_bcast(1.0 / d_min, 4) - _bcast(1.0 / d_max, 4))
+        offset = (1.0 / hypotheses - 1.0 / depth_up.clamp_min(1e-6)) / unit
+        bound = 2.0 * self.arnet.zeta_max
+        return offset.clamp(-bound, bound).unsqueeze(1)

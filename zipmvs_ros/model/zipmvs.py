@@ -116,6 +116,9 @@ class ZipMVS(nn.Module):
         self.fpn = FeaturePyramid(cfg.feature_channels)
         self.view_weights = ViewWeightNet(cfg.groups[2], cfg.view_weight_channels)
         reg_in = {lvl: (1 if cfg.group_reduction == "mean" else cfg.groups[lvl - 1]) for lvl in (1, 2, 3)}
+        if cfg.hypothesis_offsets:
+            # Levels 2 and 1 also read each hypothesis's offset from the centre (one channel).
+            reg_in = {lvl: c + (1 if lvl < 3 else 0) for lvl, c in reg_in.items()}
         self.regularizers = nn.ModuleDict(
             {
                 str(lvl): CostRegularization(reg_in[lvl], cfg.regularizer_channels, full_downsampling=(lvl == 3))
@@ -316,6 +319,10 @@ class ZipMVS(nn.Module):
             hyp = hyp.sort(dim=1).values
             cost, _ = self._aggregate(level, feat, hyp, src_features, Ks, src_T_ref, weights, kernels)
             src_features.release(level)
+            if cfg.hypothesis_offsets:
+                offsets = self.ddr[str(level)].offsets_of(hyp, depth_up, d_min, d_max)
+                cost = torch.cat([cost, offsets.to(cost.dtype)], dim=1)
+                del offsets
             depth, conf, prob = self._regress(level, cost, hyp, kernels)
             del cost
             levels[level] = LevelOutput(depth, conf, hyp, prob, spec, coeff, candidates, direction_prob)

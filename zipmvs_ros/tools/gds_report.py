@@ -16,17 +16,12 @@ import argparse
 import json
 import logging
 from pathlib import Path
-from typing import Iterator
 
-import torch
 
-from zipmvs_ros.data import middlebury_stereo
-from zipmvs_ros.data.training_set import SyntheticMVSDataset, frames_to_item, inference_size
 from zipmvs_ros.errors import ZipMVSError
 from zipmvs_ros.model.checkpoint import load_model
-from zipmvs_ros.tools.cli_common import fail, parse_size, setup_logging
-from zipmvs_ros.tools.evaluate import sevenscenes_cases
-from zipmvs_ros.tools.train import VALIDATION_SEED_START
+from zipmvs_ros.tools.analysis_samples import add_sample_arguments, grouped_samples, prepare
+from zipmvs_ros.tools.cli_common import fail, setup_logging
 from zipmvs_ros.training.speculator_report import speculator_report
 
 LOG = logging.getLogger("zipmvs.gds_report")
@@ -35,40 +30,20 @@ LOG = logging.getLogger("zipmvs.gds_report")
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="zipmvs-gds-report", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--weights", type=Path, default=None, help="checkpoint (default: the shipped weights)")
-    p.add_argument("--middlebury", type=Path, default=None, help="Middlebury 2014 stereo folder")
-    p.add_argument("--scenes", default="", help="comma-separated Middlebury scenes (default: all)")
-    p.add_argument("--sevenscenes", type=Path, default=None, help="7-Scenes sequence folder")
-    p.add_argument("--sevenscenes-frames", type=int, default=4)
-    p.add_argument("--synthetic", type=int, default=0, help="synthetic validation scenes (seeds from 900000)")
-    p.add_argument("--size", type=parse_size, default=(256, 320), help="synthetic render size")
-    p.add_argument("--threads", type=int, default=0)
+    add_sample_arguments(p, sevenscenes_frames=4)
     p.add_argument("--json", type=Path, default=None)
     p.add_argument("-v", "--verbose", action="store_true")
     return p
 
 
-def _samples(args: argparse.Namespace) -> Iterator[dict[str, torch.Tensor]]:
-    if args.middlebury is not None:
-        for vs in middlebury_stereo.load_scenes(args.middlebury, [n for n in args.scenes.split(",") if n] or None):
-            yield frames_to_item(vs.frames, vs.depth_min, vs.depth_max, inference_size(vs.frames[0].hw))
-    if args.sevenscenes is not None:
-        for vs in sevenscenes_cases(args.sevenscenes, args.sevenscenes_frames, 5):
-            yield frames_to_item(vs.frames, vs.depth_min, vs.depth_max, inference_size(vs.frames[0].hw))
-    if args.synthetic > 0:
-        ds = SyntheticMVSDataset(range(VALIDATION_SEED_START, VALIDATION_SEED_START + args.synthetic), "mixed", args.size, 5)
-        for i in range(len(ds)):
-            yield ds[i]
-
-
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     setup_logging(args.verbose)
-    if args.middlebury is None and args.sevenscenes is None and args.synthetic <= 0:
-        return fail("nothing to analyse: give --middlebury, --sevenscenes and/or --synthetic N")
-    if args.threads > 0:
-        torch.set_num_threads(args.threads)
+    refusal = prepare(args)
+    if refusal is not None:
+        return fail(refusal)
     try:
-        report = speculator_report(load_model(args.weights), _samples(args))
+        report = speculator_report(load_model(args.weights), (sample for _, sample in grouped_samples(args)))
     except ZipMVSError as exc:
         return fail(str(exc))
     if args.json is not None:

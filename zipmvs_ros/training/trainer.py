@@ -18,7 +18,7 @@ from torch.utils.data import ConcatDataset, DataLoader, Dataset, RandomSampler
 
 from zipmvs_ros.errors import CheckpointError, ConfigError
 from zipmvs_ros.data.training_set import MixedBatchSampler
-from zipmvs_ros.model.checkpoint import read_checkpoint, save_checkpoint
+from zipmvs_ros.model.checkpoint import read_checkpoint, save_checkpoint, widen_input_channels
 from zipmvs_ros.model.config import ZipMVSConfig
 from zipmvs_ros.model.zipmvs import ZipMVS
 from zipmvs_ros.training import data_parallel
@@ -248,8 +248,10 @@ class Trainer:
 
     def _initialise(self, path: str | Path) -> None:
         """Start from another run's weights. Parameters of blocks this config drops (e.g. GDS
-        for an ablation) are ignored; a parameter the weights lack is an error."""
-        state = read_checkpoint(path)["state_dict"]
+        for an ablation) are ignored; a parameter the weights lack is an error. A convolution that
+        reads more input channels here (``hypothesis_offsets``) gets zero weights on the new ones,
+        so training starts from exactly the given network."""
+        state = widen_input_channels(read_checkpoint(path)["state_dict"], self.model.state_dict())
         result = self.model.load_state_dict(state, strict=False)
         if result.missing_keys:
             raise CheckpointError(f"{path} lacks {len(result.missing_keys)} parameters of this model, e.g. {result.missing_keys[0]}")

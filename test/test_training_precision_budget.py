@@ -1,0 +1,97 @@
+"""Precision budget: stages, oracle and counterfactuals measured on valid pixels, hooks removed."""
+from __future__ import annotations
+
+import pytest
+import torch
+from torch.nn import functional as F
+
+from zipmvs_ros.data.synthetic import make_sample
+from zipmvs_ros.data.training_set import frames_to_item
+from zipmvs_ros.errors import ConfigError
+from zipmvs_ros.model.zipmvs import ZipMVS
+from zipmvs_ros.tools.precision_report import format_report
+from zipmvs_ros.training.precision_budget import COUNTERFACTUALS, STAGES, centre_replaced_by_gt, precision_budget
+from zipmvs_ros.training.speculator_report import speculation_replaced_by_input
+
+
+def _batch(seed: int) -> dict[str, torch.Tensor]:
+    s = make_sample(seed, "object", (64, 80), 3)
+    return {k: v.unsqueeze(0) for k, v in frames_to_item(s.frames, s.depth_min, s.depth_max).items()}
+
+
+def _forward(model: ZipMVS, b: dict[str, torch.Tensor]):  # noqa: ANN202 - test helper
+    return model(b["images"], b["intrinsics"], b["world_T_cam"].double(), b["depth_min"], b["depth_max"])
+
+
+def test_gt_centre_puts_level1_hypotheses_around_gt_and_is_removed() -> None:
+    torch.manual_seed(0)
+    model = ZipMVS().eval()
+    b = _batch(3)
+    gt = b["depth_gt"][:, None]
+    with torch.no_grad():
+        before = _forward(model, b).depth
+        with centre_replaced_by_gt(model, 1, gt), speculation_replaced_by_input(model):
+            out = _forward(model, b)
+        after = _forward(model, b).depth
+    assert torch.equal(before, after)  # hooks gone
+    hyp = out.levels[1].hypotheses  # (1, 5, 32, 40), sorted
+    gt1 = F.interpolate(gt, size=hyp.shape[2:], mode="nearest")
+    valid = (gt1 > 0)[:, 0]
+    assert bool(valid.any())
+    # GDS's hypothesis is the centre itself: the middle slot of five is GT; the DDR ones pair up
+    # symmetrically about it in inverse depth.
+    assert torch.allclose(hyp[:, 2][valid], gt1[:, 0][valid], rtol=1e-5)
+    inv = 1.0 / hyp
+    assert torch.allclose((inv[:, 0] + inv[:, 4])[valid] / 2, 1.0 / gt1[:, 0][valid], rtol=1e-4)
+    with pytest.raises(ConfigError, match="levels 2 and 1"):
+        with centre_replaced_by_gt(model, 3, gt):
+            pass
+
+
+def test_budget_report_is_consistent() -> None:
+    torch.manual_seed(0)
+    model = ZipMVS()
+    samples = [("synthetic", {k: v[0] for k, v in _batch(s).items()}) for s in (4, 5)]
+    report = precision_budget(model, samples)
+    entry = report["synthetic"]
+    n_valid = int(sum(int(item["mask"].sum()) for _, item in samples))
+    assert entry["pixels"] == n_valid
+    assert set(entry["stages"]) == set(STAGES) and set(entry["counterfactual"]) == set(COUNTERFACTUALS)
+    for shares in list(entry["stages"].values()) + [s for cf in entry["counterfactual"].values() for s in cf.values()]:
+        values = [shares[k] for k in ("within_1pct", "within_2pct", "within_5pct", "within_10pct")]
+        assert all(0.0 <= v <= 1.0 for v in values) and values == sorted(values)
+    # Level 2 is not touched by a level-1 counterfactual; level-2 counterfactual has both levels.
+    assert set(entry["counterfactual"]["gt_centre_level1"]) == {"level1", "refined"}
+    assert set(entry["counterfactual"]["gt_centre_level2"]) == {"level2", "level1", "refined"}
+    for oracle in entry["oracle"].values():
+        assert 0.0 <= oracle["best_within_1pct"] <= oracle["best_within_2pct"] <= oracle["best_within_5pct"] <= 1.0
+    assert 0.0 <= entry["bracketed"]["share_of_pixels"] <= entry["oracle"]["level1"]["gt_in_span"] + 1e-9
+    assert 0.0 <= entry["interval"]["out_of_reach"] <= 1.0
+    slots = entry["slots"]
+    assert sum(slots["argmax_share"]) == pytest.approx(1.0)
+    assert sum(slots["mean_probability"]) == pytest.approx(1.0, abs=1e-5)
+    table = format_report(report)
+    assert "### synthetic" in table and "gt_centre_level1: level1" in table
+
+
+def test_budget_refuses_samples_without_gt() -> None:
+    item = {k: v[0] for k, v in _batch(6).items()}
+    item["depth_gt"] = torch.zeros_like(item["depth_gt"])
+    with pytest.raises(ConfigError, match="no valid GT"):
+        precision_budget(ZipMVS(), [("x", item)])
+    with pytest.raises(ConfigError, match="no samples"):
+        precision_budget(ZipMVS(), [])
+
+
+def test_precision_report_cli(tmp_path, capsys) -> None:  # noqa: ANN001 - pytest fixtures
+    import json
+
+    from zipmvs_ros.tools import gds_report, precision_report
+
+    assert precision_report.main([]) == 1  # no data named: refused with a message
+    assert gds_report.main([]) == 1
+    out = tmp_path / "budget.json"
+    assert precision_report.main(["--synthetic", "1", "--size", "64x80", "--threads", "1", "--json", str(out)]) == 0
+    report = json.loads(out.read_text())["report"]
+    assert set(report) == {"synthetic"} and report["synthetic"]["pixels"] > 0
+    assert "| refined |" in capsys.readouterr().out

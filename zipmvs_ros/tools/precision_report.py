@@ -1,0 +1,100 @@
+"""zipmvs-precision-report: where do given weights lose the share of pixels within 1-2 %?
+
+Runs :func:`training.precision_budget.precision_budget` on Middlebury stereo scenes (default:
+the three held back from training), 7-Scenes references from the held-back block and/or
+synthetic validation scenes, prints one table per data group (each stage's share within
+1 / 2 / 5 / 10 %, the counterfactuals with a GT centre, the oracle hypothesis, the level-1
+interval and the slot probabilities with symmetric hypotheses) and writes the whole report as
+JSON with ``--json``. What each entry means is in the module docstring of
+``zipmvs_ros/training/precision_budget.py`` and in docs/precision.md.
+
+Example:
+    zipmvs-precision-report --middlebury ../shared/data/middlebury_eval3_q \\
+        --sevenscenes ../shared/data/sevenscenes_seq --json docs/bench/precision_budget.json
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+from pathlib import Path
+
+
+from zipmvs_ros.errors import ZipMVSError
+from zipmvs_ros.model.checkpoint import load_model
+from zipmvs_ros.tools.analysis_samples import add_sample_arguments, grouped_samples, prepare
+from zipmvs_ros.tools.cli_common import fail, setup_logging
+from zipmvs_ros.tools.train import DEFAULT_MIDDLEBURY_VAL
+from zipmvs_ros.training.precision_budget import precision_budget
+
+LOG = logging.getLogger("zipmvs.precision_report")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="zipmvs-precision-report", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--weights", type=Path, default=None, help="checkpoint (default: the shipped weights)")
+    add_sample_arguments(p, sevenscenes_frames=8, default_scenes=DEFAULT_MIDDLEBURY_VAL)
+    p.add_argument("--json", type=Path, default=None, help="write the report here")
+    p.add_argument("-v", "--verbose", action="store_true")
+    return p
+
+
+def _row(name: str, shares: dict[str, float]) -> str:
+    cells = " | ".join(f"{100 * shares[k]:.1f}" for k in ("within_1pct", "within_2pct", "within_5pct", "within_10pct"))
+    return f"| {name} | {cells} |"
+
+
+def format_report(report: dict[str, dict[str, object]]) -> str:
+    """Markdown tables of a :func:`precision_budget` report."""
+    lines: list[str] = []
+    for group, entry in report.items():
+        lines += [f"### {group} ({entry['pixels']} GT pixels)", "",
+                  "| depth | within 1 % | 2 % | 5 % | 10 % |", "|---|---|---|---|---|"]
+        for stage, shares in entry["stages"].items():  # type: ignore[attr-defined]
+            lines.append(_row(stage, shares))
+        for cf, stages in entry["counterfactual"].items():  # type: ignore[attr-defined]
+            for stage, shares in stages.items():
+                lines.append(_row(f"{cf}: {stage}", shares))
+        lines.append("")
+        for level, oracle in entry["oracle"].items():  # type: ignore[attr-defined]
+            lines.append(f"- {level} oracle: nearest hypothesis within 1/2/5 % on "
+                         f"{100 * oracle['best_within_1pct']:.1f} / {100 * oracle['best_within_2pct']:.1f} / "
+                         f"{100 * oracle['best_within_5pct']:.1f} %, GT in span {100 * oracle['gt_in_span']:.1f} %")
+        interval = entry["interval"]
+        lines.append(f"- level-1 half-span / depth (median) {100 * interval['half_span_rel']['q50']:.1f} %, centre error "
+                     f"(median) {100 * interval['centre_error_rel']['q50']:.1f} %, out of reach {100 * interval['out_of_reach']:.1f} %")
+        bracketed = entry["bracketed"]
+        lines.append(f"- GT between two level-1 hypotheses on {100 * bracketed['share_of_pixels']:.1f} %: gap (median) "
+                     f"{100 * bracketed['gap_rel']['q50']:.2f} %, regressed within 2 % on {100 * bracketed['within_2pct']:.1f} %")
+        if "slots" in entry:
+            slots = entry["slots"]
+            lines.append("- hypotheses symmetric about GT (slot 2 = GT): most probable slot "
+                         + " / ".join(f"{100 * s:.0f}" for s in slots["argmax_share"]) + " %, mean probability "
+                         + " / ".join(f"{p:.2f}" for p in slots["mean_probability"]))
+        lines.append("")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    setup_logging(args.verbose)
+    refusal = prepare(args)
+    if refusal is not None:
+        return fail(refusal)
+    try:
+        report = precision_budget(load_model(args.weights), grouped_samples(args))
+    except ZipMVSError as exc:
+        return fail(str(exc))
+    if args.json is not None:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps({"weights": str(args.weights or "shipped"), "report": report}, indent=2) + "\n")
+    print(format_report(report))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
+
+
+__all__ = ["main", "build_parser", "format_report"]

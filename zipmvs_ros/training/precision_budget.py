@@ -1,0 +1,235 @@
+"""Where is precision lost? Per-stage accuracy and the counterfactuals that say which stage caps it.
+
+For each sample (a training-set dict with GT depth) the network runs as trained and with one
+input replaced, and every depth map is compared with GT at the input resolution (each level's
+depth nearest-upsampled, as ``zipmvs-eval`` scores the refined output):
+
+* ``stages``: share within 1 / 2 / 5 / 10 % of level 3, level 2, level 1 (nearest), level 1
+  bilinearly upsampled (the refinement bypassed) and the refined output;
+* ``oracle``: per fine level, the share where the hypothesis nearest GT is within 1 / 2 / 5 %
+  ("was the right depth on offer") and where GT lies inside the hypotheses' span;
+* ``counterfactual``: the network with the centre of level 2 or of level 1 replaced by GT (what
+  the finer stages reach from a perfect start), and with level 1's centre *and* its speculative
+  hypothesis at GT (all five hypotheses symmetric about the truth);
+* ``interval``: level 1's DDR half-span and its centre error, both relative to GT depth
+  (quantiles), and the share of pixels whose centre error exceeds the half-span (out of reach);
+* ``bracketed``: on level-1 pixels whose GT lies between two adjacent hypotheses, the gap between
+  them and the regressed error, both relative (quantiles), and the share within 2 %;
+* ``slots``: with every level-1 hypothesis symmetric about GT, the share of pixels whose most
+  probable hypothesis is each sorted slot and the mean probability per slot (slot 2 is GT: a
+  regulariser that reads the cost puts most mass there).
+
+Pixels are pooled per dataset group, as ``trainer.evaluate_dataset`` scores a validation set.
+"""
+from __future__ import annotations
+
+from contextlib import ExitStack, contextmanager
+from typing import Iterable, Iterator
+
+import numpy as np
+import torch
+from torch.nn import functional as F
+
+from zipmvs_ros.errors import ConfigError
+from zipmvs_ros.model.zipmvs import ZipMVS, ZipMVSOutput
+from zipmvs_ros.training.speculator_report import speculation_replaced_by_input
+
+THRESHOLDS = (0.01, 0.02, 0.05, 0.10)
+QUANTILES = (0.1, 0.25, 0.5, 0.75, 0.9)
+STAGES = ("level3", "level2", "level1", "level1_bilinear", "refined")
+COUNTERFACTUALS = ("gt_centre_level2", "gt_centre_level1", "gt_centre_and_speculation_level1")
+
+
+def _at(x: torch.Tensor, size: tuple[int, int], mode: str = "nearest") -> torch.Tensor:
+    """Resample (B, C, h, w) to ``size``."""
+    if tuple(x.shape[2:]) == tuple(size):
+        return x
+    if mode == "nearest":
+        return F.interpolate(x, size=size, mode="nearest")
+    return F.interpolate(x, size=size, mode=mode, align_corners=False)
+
+
+@contextmanager
+def centre_replaced_by_gt(model: ZipMVS, level: int, depth_gt: torch.Tensor) -> Iterator[None]:
+    """Within the block, level ``level``'s DDR and GDS receive GT (nearest-resampled to the level)
+    as the upsampled previous depth wherever GT is valid (> 0); elsewhere the network's own.
+
+    Args:
+        level: 2 or 1.
+        depth_gt: (B, 1, H, W) GT depth, 0 where unknown.
+    """
+    if level not in (1, 2):
+        raise ConfigError(f"the centre exists at levels 2 and 1, not {level}")
+
+    def replaced(depth_up: torch.Tensor) -> torch.Tensor:
+        gt = _at(depth_gt, tuple(depth_up.shape[2:])).to(depth_up.dtype)
+        return torch.where(gt > 0, gt, depth_up)
+
+    handles = [model.ddr[str(level)].register_forward_pre_hook(lambda _m, args: (replaced(args[0]),) + tuple(args[1:]))]
+    if str(level) in model.gds:
+        handles.append(model.gds[str(level)].register_forward_pre_hook(
+            lambda _m, args: (args[0], replaced(args[1])) + tuple(args[2:])))
+    try:
+        yield
+    finally:
+        for handle in handles:
+            handle.remove()
+
+
+def _np(x: torch.Tensor) -> np.ndarray:
+    """A tensor's values as a float64 numpy array on the host."""
+    return x.double().cpu().numpy()
+
+
+def _rel(depth: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor) -> np.ndarray:
+    """Relative error |d - gt| / gt on valid pixels, float64 (n,)."""
+    return _np(((depth - gt).abs() / gt.clamp_min(1e-9))[valid])
+
+
+def _shares(rel: np.ndarray, thresholds: Iterable[float] = THRESHOLDS) -> dict[str, float]:
+    return {f"within_{round(100 * t)}pct": float((rel < t).mean()) if rel.size else float("nan") for t in thresholds}
+
+
+def _quantiles(x: np.ndarray) -> dict[str, float]:
+    if x.size == 0:
+        return {f"q{round(100 * q)}": float("nan") for q in QUANTILES}
+    return {f"q{round(100 * q)}": float(v) for q, v in zip(QUANTILES, np.quantile(x, QUANTILES))}
+
+
+class _Pool:
+    """Per-key lists of arrays, concatenated at the end."""
+
+    def __init__(self) -> None:
+        self.parts: dict[str, list[np.ndarray]] = {}
+
+    def add(self, key: str, values: np.ndarray) -> None:
+        self.parts.setdefault(key, []).append(values)
+
+    def get(self, key: str) -> np.ndarray:
+        parts = self.parts.get(key, [])
+        return np.concatenate(parts) if parts else np.zeros(0)
+
+
+def _forward(model: ZipMVS, batch: dict[str, torch.Tensor]) -> ZipMVSOutput:
+    return model(batch["images"], batch["intrinsics"], batch["world_T_cam"].double(), batch["depth_min"], batch["depth_max"])
+
+
+def _sample_stats(model: ZipMVS, batch: dict[str, torch.Tensor], pool: _Pool) -> None:
+    """Add one sample's pixels to ``pool`` (the keys of :func:`precision_budget`'s report)."""
+    gt = batch["depth_gt"][:, None].float()
+    valid = gt > 0
+    size = tuple(gt.shape[2:])
+    out = _forward(model, batch)
+    for level in (3, 2, 1):
+        pool.add(f"stage/level{level}", _rel(_at(out.levels[level].depth, size), gt, valid))
+    pool.add("stage/level1_bilinear", _rel(_at(out.levels[1].depth, size, "bilinear"), gt, valid))
+    pool.add("stage/refined", _rel(out.depth, gt, valid))
+
+    for level in (2, 1):
+        hyp = _at(out.levels[level].hypotheses, size)
+        best = (hyp - gt).abs().min(dim=1, keepdim=True).values
+        pool.add(f"oracle/level{level}/best", _np((best / gt.clamp_min(1e-9))[valid]))
+        in_span = (hyp[:, :1] <= gt) & (gt <= hyp[:, -1:])
+        pool.add(f"oracle/level{level}/in_span", _np(in_span[valid]))
+
+    # Level 1 at its own resolution: interval vs centre error, bracketed pixels.
+    lvl1 = out.levels[1]
+    h1 = tuple(lvl1.depth.shape[2:])
+    gt1 = _at(gt, h1)
+    v1 = gt1 > 0
+    centre = F.interpolate(out.levels[2].depth, size=h1, mode="bilinear", align_corners=False)
+    hyp1 = lvl1.hypotheses
+    half_span = (hyp1[:, -1:] - hyp1[:, :1]) / 2
+    pool.add("interval/half_span", _np((half_span / gt1.clamp_min(1e-9))[v1]))
+    centre_err = (centre - gt1).abs() / gt1.clamp_min(1e-9)
+    pool.add("interval/centre_error", _np(centre_err[v1]))
+    reach = torch.where(gt1 >= centre, hyp1[:, -1:] - centre, centre - hyp1[:, :1])
+    pool.add("interval/out_of_reach", _np(((gt1 - centre).abs() > reach)[v1]))
+    below = (hyp1 <= gt1).sum(dim=1, keepdim=True)  # index of the first hypothesis above GT
+    inside = v1 & (below > 0) & (below < hyp1.shape[1])
+    upper = below.clamp(1, hyp1.shape[1] - 1)
+    gap = (hyp1.gather(1, upper) - hyp1.gather(1, upper - 1)) / gt1.clamp_min(1e-9)
+    pool.add("bracketed/inside", _np(inside[v1]))
+    pool.add("bracketed/gap", _np(gap[inside]))
+    pool.add("bracketed/error", _rel(lvl1.depth, gt1, inside))
+
+    for name, level, symmetric in (("gt_centre_level2", 2, False), ("gt_centre_level1", 1, False),
+                                   ("gt_centre_and_speculation_level1", 1, True)):
+        with ExitStack() as stack:
+            stack.enter_context(centre_replaced_by_gt(model, level, gt))
+            if symmetric and model.config.use_gds:
+                stack.enter_context(speculation_replaced_by_input(model))
+            cf = _forward(model, batch)
+        for stage_level in (2, 1):
+            if stage_level <= level:
+                pool.add(f"cf/{name}/level{stage_level}", _rel(_at(cf.levels[stage_level].depth, size), gt, valid))
+        pool.add(f"cf/{name}/refined", _rel(cf.depth, gt, valid))
+        if symmetric:
+            prob = cf.levels[1].probability
+            v = v1[:, 0]
+            winner = prob.argmax(dim=1)[v]
+            pool.add("slots/argmax", _np(winner))
+            for j in range(prob.shape[1]):
+                pool.add(f"slots/probability/{j}", _np(prob[:, j][v]))
+
+
+def _group_report(pool: _Pool, hypotheses: int) -> dict[str, object]:
+    report: dict[str, object] = {"pixels": int(pool.get("stage/refined").size)}
+    report["stages"] = {s: _shares(pool.get(f"stage/{s}")) for s in STAGES}
+    report["oracle"] = {
+        f"level{lvl}": {**{f"best_{k}": v for k, v in _shares(pool.get(f"oracle/level{lvl}/best"), THRESHOLDS[:3]).items()},
+                        "gt_in_span": float(pool.get(f"oracle/level{lvl}/in_span").mean())}
+        for lvl in (2, 1)
+    }
+    report["counterfactual"] = {
+        name: {key.split("/")[-1]: _shares(pool.get(key)) for key in sorted(pool.parts) if key.startswith(f"cf/{name}/")}
+        for name in COUNTERFACTUALS
+    }
+    report["interval"] = {
+        "half_span_rel": _quantiles(pool.get("interval/half_span")),
+        "centre_error_rel": _quantiles(pool.get("interval/centre_error")),
+        "out_of_reach": float(pool.get("interval/out_of_reach").mean()),
+    }
+    err = pool.get("bracketed/error")
+    report["bracketed"] = {
+        "share_of_pixels": float(pool.get("bracketed/inside").mean()),
+        "gap_rel": _quantiles(pool.get("bracketed/gap")),
+        "error_rel": _quantiles(err),
+        **_shares(err, THRESHOLDS[:3]),
+    }
+    winner = pool.get("slots/argmax")
+    if winner.size:
+        report["slots"] = {
+            "argmax_share": [float((winner == j).mean()) for j in range(hypotheses)],
+            "mean_probability": [float(pool.get(f"slots/probability/{j}").mean()) for j in range(hypotheses)],
+        }
+    return report
+
+
+def precision_budget(
+    model: ZipMVS, samples: Iterable[tuple[str, dict[str, torch.Tensor]]], device: str = "cpu"
+) -> dict[str, dict[str, object]]:
+    """The report of the module docstring, one entry per sample group.
+
+    Args:
+        model: the network (put in eval mode here).
+        samples: (group name, training-set dict with ``depth_gt``) pairs; tensors unbatched.
+        device: where to run.
+
+    Returns:
+        {group: {"pixels", "stages", "oracle", "counterfactual", "interval", "bracketed", "slots"}}.
+    """
+    model.eval()
+    pools: dict[str, _Pool] = {}
+    with torch.inference_mode():
+        for group, sample in samples:
+            batch = {k: v.unsqueeze(0).to(device) for k, v in sample.items()}
+            if not bool((batch["depth_gt"] > 0).any()):
+                raise ConfigError(f"a {group} sample has no valid GT pixel")
+            _sample_stats(model, batch, pools.setdefault(group, _Pool()))
+    if not pools:
+        raise ConfigError("no samples to analyse")
+    return {group: _group_report(pool, model.config.hypotheses_at(1)) for group, pool in pools.items()}
+
+
+__all__ = ["precision_budget", "centre_replaced_by_gt", "THRESHOLDS", "STAGES", "COUNTERFACTUALS"]
