@@ -447,3 +447,18 @@ def test_library_name_follows_sources_and_flags(monkeypatch: pytest.MonkeyPatch)
     assert name.startswith(ck.LIBRARY_NAME + "_") and name == ck.library_name()
     monkeypatch.setattr(ck, "CFLAGS", ck.CFLAGS + ("-g",))
     assert ck.library_name() != name
+
+
+def test_folded_network_with_hypothesis_offsets_gives_the_eager_depth(kernels: ck.CpuKernels) -> None:
+    """With ``hypothesis_offsets`` the level-2/1 U-Nets read two channels (cost, offset): their
+    first layer leaves the one-input kernel for oneDNN; the result is still the eager one."""
+    torch.manual_seed(0)
+    model = ZipMVS(ZipMVSConfig(hypothesis_offsets=True)).eval()
+    for level in ("1", "2"):
+        torch.nn.init.normal_(model.regularizers[level].enc0[0].weight, std=0.3)
+    model = fold_batchnorm(model)
+    eager = predict(model, *_inputs())
+    model.use_cpu_kernels = True
+    fused = predict(model, *_inputs())
+    torch.testing.assert_close(fused.depth, eager.depth, rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(fused.confidence, eager.confidence, rtol=1e-4, atol=1e-4)
