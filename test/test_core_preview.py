@@ -17,6 +17,9 @@ from zipmvs_ros.core.preview import (
     depth_panel,
     robust_range,
     save_png,
+    textured,
+    trusted_depth,
+    UNTRUSTED,
 )
 
 TURBO = colormap_lut(cv2.COLORMAP_TURBO)
@@ -113,6 +116,72 @@ def test_compose_preview_layout(tmp_path: Path) -> None:
     back = cv2.cvtColor(cv2.imread(str(path)), cv2.COLOR_BGR2RGB)
     np.testing.assert_array_equal(back, out)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["p.png"]
+
+
+def _space_view() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A 'station' (textured block, depth 10-12 m, its 1-pixel rim of sky at the station's depth as
+    a network gives it) on a black sky the network gave 90-150 m to, with a low-confidence band
+    inside the station: (image, depth, confidence)."""
+    rng = np.random.default_rng(1)
+    image = np.zeros((60, 80, 3), np.uint8)
+    image[15:45, 20:60] = rng.integers(60, 256, (30, 40, 3), dtype=np.uint8)
+    depth = np.linspace(90.0, 150.0, 80)[None, :].repeat(60, axis=0)
+    depth[14:46, 19:61] = np.linspace(10.0, 12.0, 42)[None, :]
+    conf = np.full((60, 80), 0.9, np.float32)
+    conf[15:20, 20:60] = 0.2
+    return image, depth, conf
+
+
+def test_textured_finds_the_object_not_the_black_sky() -> None:
+    image, _, _ = _space_view()
+    tex = textured(image)
+    assert tex[20:40, 25:55].all()
+    assert not tex[:10].any() and not tex[:, :15].any()
+    assert tex[15:45, 19].all() and not tex[15:45, 18].any()  # the rim: 1 pixel outside
+    assert not textured(np.full((8, 8), 200, np.uint8)).any()
+
+
+def test_trusted_depth_rules() -> None:
+    image, depth, conf = _space_view()
+    depth[30, 30] = np.nan
+    depth[31, 31] = -1.0
+    keep = trusted_depth(depth, conf, 0.3, image)
+    assert keep[25:40, 25:55].sum() == 15 * 30 - 2 and not keep[30, 30] and not keep[31, 31]
+    assert not keep[15:20, 20:60].any()  # confidence 0.2 <= 0.3
+    assert not keep[:10].any()  # the sky: confident, but no texture
+    conf[40, 40] = 0.3
+    assert not trusted_depth(depth, conf, 0.3)[40, 40]  # strictly above, as fusion
+    assert trusted_depth(depth, conf, 0.3)[:10].all()  # without the image only confidence counts
+    small = cv2.resize(image, (40, 30), interpolation=cv2.INTER_NEAREST)
+    assert not trusted_depth(depth, conf, 0.3, small)[:10].any()  # image of another size: resized
+    with pytest.raises(InputError):
+        trusted_depth(depth, conf[:10])
+
+
+def test_preview_of_untrusted_pixels_is_neutral_and_the_range_comes_from_kept_pixels() -> None:
+    image, depth, conf = _space_view()
+    keep = trusted_depth(depth, conf, 0.3, image)
+    out = compose_preview(image, depth, conf, min_height=60, keep=keep)
+    panel = out[:, 84:84 + 80]  # image panel (80 columns) + 4-column separator
+    np.testing.assert_array_equal(panel[:10], np.broadcast_to(UNTRUSTED, (10, 80, 3)))
+    np.testing.assert_array_equal(panel[15:20, 20:60], np.broadcast_to(UNTRUSTED, (5, 40, 3)))
+    # The kept station spans the whole scale: 10 m near blue, 12 m near dark red; sky depth
+    # (up to 150 m) does not stretch it.
+    assert _lut_index(panel[30, 19]) < 20 and _lut_index(panel[30, 60]) > 235
+    # Grey is no colour of the scale.
+    assert np.abs(TURBO.astype(int) - np.array(UNTRUSTED)).sum(axis=1).min() > 60
+    # Without keep every finite depth is coloured and the sky takes the top of the range.
+    plain = compose_preview(image, depth, conf, min_height=60)[:, 84:84 + 80]
+    assert _lut_index(plain[5, 79]) > 235 and _lut_index(plain[30, 60]) < 20
+    # The confidence panel is unchanged by keep.
+    np.testing.assert_array_equal(out[:, -plain.shape[1]:], compose_preview(image, depth, conf, min_height=60)[:, -plain.shape[1]:])
+
+
+def test_keep_must_match_the_map() -> None:
+    with pytest.raises(InputError):
+        depth_panel(np.ones((4, 4)), keep=np.ones((4, 5), bool))
+    with pytest.raises(InputError):
+        depth_panel(np.ones((4, 4)), keep=np.ones((4, 4), np.uint8))
 
 
 def test_errors(tmp_path: Path) -> None:

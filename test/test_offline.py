@@ -33,6 +33,7 @@ from zipmvs_ros.offline import (
     write_view_files,
 )
 from zipmvs_ros.core.pipeline import DepthResult
+from zipmvs_ros.core.preview import UNTRUSTED
 
 H, W = 24, 32
 K = np.array([[30.0, 0.0, 15.5], [0.0, 30.0, 11.5], [0.0, 0.0, 1.0]])
@@ -268,6 +269,26 @@ class TestResultDir:
         assert [v["kept_points"] for v in summary["views"]] == rec.fusion.kept_counts.tolist()
         assert summary["views"][0]["inference_hw"] == [H, W] and summary["settings"]["min_consistent"] == 2
         assert not list(root.glob(".zipmvs-partial-*"))
+
+    def test_preview_shows_dark_and_unconfident_pixels_neutral(self, tmp_path: Path, frames: list[Frame]) -> None:
+        frames[0].image[:, :8] = 0  # a black sky over the left quarter of view 0
+        cfg = OfflineConfig(num_views=3, fusion=FusionConfig(min_consistent=2), min_intensity=10)
+        rec = reconstruct(PlaneEstimator(), frames, RANGES, config=cfg)
+        rec.views[1].confidence[12:, :] = 0.2  # below the fusion threshold (0.3) in view 1's lower half
+        root = tmp_path / "out"
+        with ResultDir(root) as out:
+            write_view_files(out, frames, rec, cfg)
+            out.commit()
+
+        def depth_panel(name: str) -> np.ndarray:  # image panel (W x 10 at 240 rows), 4-column separator
+            rgb = cv2.cvtColor(cv2.imread(str(root / "preview" / f"{name}.png")), cv2.COLOR_BGR2RGB)
+            return rgb[:, 10 * W + 4: 20 * W + 4]
+
+        grey = (depth_panel("00000000") == UNTRUSTED).all(axis=2)
+        assert grey[10:, :70].all()  # columns 0-6 (column 7 borders the lit part: kept)
+        assert not grey[:, 80:].any()
+        grey = (depth_panel("00000001") == UNTRUSTED).all(axis=2)
+        assert grey[120:].all() and not grey[10:120].any()
 
     def test_failure_leaves_nothing(self, tmp_path: Path, frames: list[Frame]) -> None:
         root = tmp_path / "out"

@@ -44,7 +44,7 @@ from zipmvs_ros.core.frame import Frame
 from zipmvs_ros.core.fusion import DepthView, FusionConfig, FusionResult, fuse_depth_maps, voxel_downsample
 from zipmvs_ros.core.keyframes import pair_scores
 from zipmvs_ros.core.pipeline import DepthResult
-from zipmvs_ros.core.preview import compose_preview, save_png
+from zipmvs_ros.core.preview import compose_preview, save_png, trusted_depth
 from zipmvs_ros.core.range_from_features import FeatureRangeConfig, estimate_frame_ranges
 from zipmvs_ros.data.ply import write_ply
 
@@ -372,6 +372,14 @@ def bright_mask(image: np.ndarray, min_intensity: int, radius: int = 1) -> np.nd
     return cv2.dilate(bright, kernel).astype(bool)
 
 
+def fusion_confidence(frame: Frame, view: ViewEstimate, config: OfflineConfig) -> np.ndarray:
+    """(H, W) float32: the view's confidence as fusion sees it, 0 where ``config.min_intensity``
+    finds the image dark (:func:`bright_mask`)."""
+    if config.min_intensity <= 0:
+        return view.confidence
+    return np.where(bright_mask(frame.image, config.min_intensity), view.confidence, 0.0).astype(np.float32)
+
+
 def fuse_views(frames: Sequence[Frame], views: Sequence[ViewEstimate], ranked: Sequence[Sequence[int]],
                config: OfflineConfig) -> Reconstruction:
     """Fuse the estimated depth maps with :func:`fuse_depth_maps` (+ normals, voxel downsampling)."""
@@ -386,9 +394,7 @@ def fuse_views(frames: Sequence[Frame], views: Sequence[ViewEstimate], ranked: S
                     config.fusion.min_consistent, short[0])
     depth_views = []
     for v in views:
-        conf = v.confidence
-        if config.min_intensity > 0:
-            conf = np.where(bright_mask(frames[v.index].image, config.min_intensity), conf, 0.0).astype(np.float32)
+        conf = fusion_confidence(frames[v.index], v, config)
         depth_views.append(DepthView(depth=v.depth, confidence=conf, K=v.K,
                                      world_T_cam=frames[v.index].world_T_cam, image=frames[v.index].image))
     fused = fuse_depth_maps(depth_views, src_lists, config.fusion)
@@ -507,8 +513,14 @@ def _save_npy(path: Path, array: np.ndarray) -> None:
         np.save(fh, np.ascontiguousarray(array, dtype=np.float32), allow_pickle=False)
 
 
-def write_view_files(out: ResultDir, frames: Sequence[Frame], rec: Reconstruction) -> None:
-    """depth/, confidence/ (.npy float32), mask/ (.png 0/255) and preview/ (.png) of every view."""
+def write_view_files(out: ResultDir, frames: Sequence[Frame], rec: Reconstruction,
+                     config: OfflineConfig | None = None) -> None:
+    """depth/, confidence/ (.npy float32), mask/ (.png 0/255) and preview/ (.png) of every view.
+
+    The preview's depth panel shows in colour only the pixels with a trustworthy depth: confidence
+    above the fusion threshold, not dark (``min_intensity``) and textured
+    (:func:`zipmvs_ros.core.preview.trusted_depth`); the others are neutral grey."""
+    cfg = OfflineConfig() if config is None else config
     for k, view in enumerate(rec.views):
         frame = frames[view.index]
         _save_npy(out.path(f"depth/{view.name}.npy"), view.depth)
@@ -516,7 +528,9 @@ def write_view_files(out: ResultDir, frames: Sequence[Frame], rec: Reconstructio
         mask = rec.fusion.masks[k].astype(np.uint8) * 255
         if not cv2.imwrite(str(out.path(f"mask/{view.name}.png")), mask):
             raise InputError(f"cannot write the mask of view {view.name}")
-        save_png(out.path(f"preview/{view.name}.png"), compose_preview(frame.image, view.depth, view.confidence))
+        keep = trusted_depth(view.depth, fusion_confidence(frame, view, cfg), cfg.fusion.conf_threshold, frame.image)
+        save_png(out.path(f"preview/{view.name}.png"),
+                 compose_preview(frame.image, view.depth, view.confidence, keep=keep))
 
 
 def write_cloud(out: ResultDir, rec: Reconstruction) -> Path:

@@ -4,6 +4,12 @@ Every function returns uint8 RGB images. A colour-mapped panel carries a colour 
 right: a gradient strip (top = high end of the range, bottom = low end) with tick values written
 beside it and a label above. Invalid values (NaN / Inf) are drawn black; the bar's background is
 dark grey so black is never mistaken for a colour of the scale.
+
+A depth preview can be given the pixels whose depth is trustworthy (``keep``, e.g. from
+:func:`trusted_depth`: confident and textured): the others are drawn in a neutral grey
+(:data:`UNTRUSTED`, no colour of the turbo scale) and the colour range comes from the kept
+pixels only, as the fused cloud's picture shows only the points that survived; a black sky the
+network gave some far depth to is then grey, not painted as depth.
 """
 from __future__ import annotations
 
@@ -20,6 +26,8 @@ _FONT = cv2.FONT_HERSHEY_SIMPLEX
 _BAR_BG = (40, 40, 40)
 _TEXT = (255, 255, 255)
 _GAP = 4
+#: RGB of pixels whose value is not trusted (see ``keep`` in :func:`colorize`).
+UNTRUSTED = (128, 128, 128)
 
 
 def colormap_lut(colormap: int) -> np.ndarray:
@@ -51,14 +59,80 @@ def robust_range(values: np.ndarray, percentiles: tuple[float, float] = (2.0, 98
     return lo, hi
 
 
+def textured(image: np.ndarray, radius: int = 1, min_std: float = 1.0) -> np.ndarray:
+    """(H, W) bool: the grey level varies around the pixel (its standard deviation over the
+    (2 radius + 1)^2 window is at least ``min_std``), so stereo has something to match. A black
+    sky or a saturated patch is not textured; an object's rim is, up to ``radius`` outside it
+    (the 1-pixel rim of the default is the one fusion's ``min_intensity`` test keeps too).
+
+    Args:
+        image: (H, W, 3) uint8 RGB or (H, W) uint8 grey.
+        radius: half-size of the square window (>= 1).
+        min_std: threshold in grey levels (0-255 scale).
+    """
+    img = np.asarray(image)
+    if img.ndim == 3:
+        img = img.mean(axis=2)
+    if img.ndim != 2:
+        raise InputError(f"image must be (H, W, 3) or (H, W), got shape {np.asarray(image).shape}")
+    if radius < 1:
+        raise ConfigError(f"radius must be >= 1, got {radius}")
+    grey = img.astype(np.float64)
+    size = (2 * radius + 1, 2 * radius + 1)
+    mean = cv2.blur(grey, size, borderType=cv2.BORDER_REFLECT)
+    mean_sq = cv2.blur(grey * grey, size, borderType=cv2.BORDER_REFLECT)
+    return np.maximum(mean_sq - mean * mean, 0.0) >= float(min_std) ** 2
+
+
+def trusted_depth(depth_hw: np.ndarray, confidence_hw: np.ndarray | None = None, conf_threshold: float = 0.0,
+                  image: np.ndarray | None = None) -> np.ndarray:
+    """(H, W) bool: pixels with a depth worth showing: finite and > 0, confidence strictly above
+    ``conf_threshold`` (the fusion's rule) when a confidence is given, and :func:`textured`
+    when the image is given (resized to the map's size first).
+
+    Args:
+        depth_hw: (H, W) depth.
+        confidence_hw: optional (H, W) confidence in [0, 1].
+        conf_threshold: confidence threshold.
+        image: optional (h, w, 3) or (h, w) uint8 image of the view, any size.
+    """
+    depth = np.asarray(depth_hw, dtype=np.float64)
+    if depth.ndim != 2:
+        raise InputError(f"depth must be (H, W), got shape {depth.shape}")
+    with np.errstate(invalid="ignore"):
+        keep = np.isfinite(depth) & (depth > 0.0)
+    if confidence_hw is not None:
+        conf = np.asarray(confidence_hw)  # compared in its own dtype, as fusion does
+        if conf.shape != depth.shape:
+            raise InputError(f"confidence {conf.shape} and depth {depth.shape} differ in size")
+        keep &= conf > conf_threshold
+    if image is not None:
+        img = np.asarray(image)
+        if img.shape[:2] != depth.shape:
+            img = cv2.resize(img, (depth.shape[1], depth.shape[0]), interpolation=cv2.INTER_AREA)
+        keep &= textured(img)
+    return keep
+
+
+def _check_keep(keep: np.ndarray | None, shape: tuple[int, ...]) -> np.ndarray | None:
+    if keep is None:
+        return None
+    mask = np.asarray(keep)
+    if mask.dtype != bool or mask.shape != shape:
+        raise InputError(f"keep must be a bool map of shape {shape}, got {mask.shape} {mask.dtype}")
+    return mask
+
+
 def colorize(values_hw: np.ndarray, value_range: tuple[float, float],
-             colormap: int = cv2.COLORMAP_TURBO) -> np.ndarray:
+             colormap: int = cv2.COLORMAP_TURBO, keep: np.ndarray | None = None) -> np.ndarray:
     """Map values linearly onto a colormap; values outside the range are clipped.
 
     Args:
         values_hw: (H, W) map; NaN / Inf are drawn black.
         value_range: (lo, hi), lo < hi, mapped to the colormap's first and last colours.
         colormap: OpenCV colormap id.
+        keep: optional (H, W) bool, the trusted pixels; finite values elsewhere are drawn
+            :data:`UNTRUSTED` grey.
 
     Returns:
         (H, W, 3) uint8 RGB.
@@ -72,6 +146,9 @@ def colorize(values_hw: np.ndarray, value_range: tuple[float, float],
     finite = np.isfinite(vals)
     t = np.clip((np.where(finite, vals, lo) - lo) / (hi - lo), 0.0, 1.0)
     rgb = colormap_lut(colormap)[np.rint(t * 255.0).astype(np.uint8)]
+    mask = _check_keep(keep, vals.shape)
+    if mask is not None:
+        rgb[~mask] = UNTRUSTED
     rgb[~finite] = 0
     return rgb
 
@@ -143,22 +220,29 @@ def _resize_to_height(img: np.ndarray, height: int, nearest: bool) -> np.ndarray
 
 def map_panel(values_hw: np.ndarray, value_range: tuple[float, float] | None = None,
               percentiles: tuple[float, float] = (2.0, 98.0), colormap: int = cv2.COLORMAP_TURBO,
-              label: str = "", height: int | None = None) -> np.ndarray:
+              label: str = "", height: int | None = None, keep: np.ndarray | None = None) -> np.ndarray:
     """Colour-map a map and attach its colour bar.
 
     Args:
         values_hw: (H, W) map, NaN / Inf drawn black.
-        value_range: (lo, hi) display range; None takes it from ``percentiles`` of the finite values.
+        value_range: (lo, hi) display range; None takes it from ``percentiles`` of the finite
+            values (of the kept ones when ``keep`` is given).
         percentiles: used when value_range is None.
         colormap: OpenCV colormap id.
         label: colour-bar label.
         height: output height (the map is resized with nearest neighbour); None keeps H.
+        keep: optional (H, W) bool, the trusted pixels (others drawn :data:`UNTRUSTED` grey).
 
     Returns:
         (height, W' + bar width, 3) uint8 RGB, the map occupying the first W' columns.
     """
-    rng = robust_range(values_hw, percentiles) if value_range is None else value_range
-    rgb = colorize(values_hw, rng, colormap)
+    values = np.asarray(values_hw)
+    mask = _check_keep(keep, values.shape)
+    if value_range is not None:
+        rng = value_range
+    else:
+        rng = robust_range(values if mask is None else values[mask], percentiles)
+    rgb = colorize(values, rng, colormap, mask)
     if height is not None:
         rgb = _resize_to_height(rgb, int(height), nearest=True)
     return np.concatenate([rgb, colour_bar(rgb.shape[0], rng, colormap, label)], axis=1)
@@ -166,9 +250,10 @@ def map_panel(values_hw: np.ndarray, value_range: tuple[float, float] | None = N
 
 def depth_panel(depth_hw: np.ndarray, value_range: tuple[float, float] | None = None,
                 percentiles: tuple[float, float] = (2.0, 98.0), height: int | None = None,
-                unit: str = "m") -> np.ndarray:
-    """Depth picture (turbo colormap, near = blue) with a colour bar labelled ``depth [unit]``."""
-    return map_panel(depth_hw, value_range, percentiles, cv2.COLORMAP_TURBO, f"depth [{unit}]", height)
+                unit: str = "m", keep: np.ndarray | None = None) -> np.ndarray:
+    """Depth picture (turbo colormap, near = blue) with a colour bar labelled ``depth [unit]``;
+    ``keep``: optional (H, W) bool of trusted pixels (see :func:`map_panel`)."""
+    return map_panel(depth_hw, value_range, percentiles, cv2.COLORMAP_TURBO, f"depth [{unit}]", height, keep)
 
 
 def confidence_panel(confidence_hw: np.ndarray, height: int | None = None) -> np.ndarray:
@@ -178,15 +263,20 @@ def confidence_panel(confidence_hw: np.ndarray, height: int | None = None) -> np
 
 
 def compose_preview(image: np.ndarray, depth_hw: np.ndarray, confidence_hw: np.ndarray | None = None,
-                    depth_range: tuple[float, float] | None = None, min_height: int = 240) -> np.ndarray:
+                    depth_range: tuple[float, float] | None = None, min_height: int = 240,
+                    keep: np.ndarray | None = None) -> np.ndarray:
     """Side-by-side [image | depth + bar | confidence + bar] picture.
 
     Args:
         image: (h, w, 3) uint8 RGB or (h, w) uint8 grey, any resolution.
         depth_hw: (H, W) depth, NaN invalid.
         confidence_hw: optional (H', W') confidence in [0, 1]; omitted panel when None.
-        depth_range: fixed (lo, hi) depth display range; None = 2nd-98th percentile.
+        depth_range: fixed (lo, hi) depth display range; None = 2nd-98th percentile (of the
+            kept pixels when ``keep`` is given).
         min_height: panels are enlarged to at least this height so the bar text stays legible.
+        keep: optional (H, W) bool, the pixels whose depth is trusted (:func:`trusted_depth`);
+            the depth panel draws the others :data:`UNTRUSTED` grey. The confidence panel
+            shows every pixel.
 
     Returns:
         (max(H, min_height), total width, 3) uint8 RGB; panels separated by 4 black columns.
@@ -202,7 +292,7 @@ def compose_preview(image: np.ndarray, depth_hw: np.ndarray, confidence_hw: np.n
     if min_height < 32:
         raise ConfigError(f"min_height must be >= 32 px, got {min_height}")
     height = max(int(depth.shape[0]), int(min_height))
-    panels = [_resize_to_height(img, height, nearest=False), depth_panel(depth, depth_range, height=height)]
+    panels = [_resize_to_height(img, height, nearest=False), depth_panel(depth, depth_range, height=height, keep=keep)]
     if confidence_hw is not None:
         conf = np.asarray(confidence_hw)
         if conf.ndim != 2:

@@ -238,7 +238,7 @@ def _run(args: argparse.Namespace) -> dict[str, Any]:
         finally:
             bar.close()
         rec = fuse_views(scene.frames, views, ranked, config)
-        write_view_files(out, scene.frames, rec)
+        write_view_files(out, scene.frames, rec, config)
         write_cloud(out, rec)
         outputs = ["depth/", "confidence/", "mask/", "preview/", "fused.ply"]
         if scene.kind in (InputKind.BAG, InputKind.MCAP) and not args.no_result_bag:
