@@ -25,6 +25,8 @@ setup(
         "opencv-python-headless>=4.8",
         "mcap>=1.1",
         "rosbags>=0.10",
+        # zipmvs-train --config reads YAML; rosbags already depends on ruamel.yaml.
+        "ruamel.yaml>=0.17",
         # Builds the fused CPU sweep kernel (model/csrc) through torch's C++ extension loader,
         # which needs ninja; without it (or gcc) inference runs the eager path.
         "ninja>=1.11",
@@ -49,6 +51,7 @@ setup(
             "zipmvs-bench-node = zipmvs_ros.tools.bench_node:main",
             "zipmvs-bench-train = zipmvs_ros.tools.bench_train:main",
             "zipmvs-train = zipmvs_ros.tools.train:main",
+            "zipmvs-record-run = zipmvs_ros.tools.record_run:main",
             "zipmvs-gpu-suite = zipmvs_ros.tools.gpu_suite:main",
             "zipmvs-plot-training = zipmvs_ros.tools.plot_training:main",
             "zipmvs-middlebury-demo = zipmvs_ros.tools.middlebury_demo:main",

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import lzma
 from pathlib import Path
 
 import cv2
@@ -32,3 +33,16 @@ def test_cli_writes_a_picture(tmp_path: Path) -> None:
     img = cv2.imread(str(out))
     assert img is not None and img.shape[0] > 400
     assert main([str(tmp_path / "missing"), "--out", str(out)]) != 0
+
+
+def test_cli_reads_a_compressed_log_as_finished_runs_keep_it(tmp_path: Path) -> None:
+    rows = [{"step": i, "loss": 1.0 / i, "refined": 0.5 / i} for i in range(1, 30)]
+    text = "".join(json.dumps(r) + "\n" for r in rows)
+    plain, packed = tmp_path / "plain", tmp_path / "packed"
+    plain.mkdir()
+    packed.mkdir()
+    (plain / "train_log.jsonl").write_text(text)
+    (packed / "train_log.jsonl.xz").write_bytes(lzma.compress(text.encode()))
+    for run in (plain, packed):
+        assert main([str(run), "--out", str(tmp_path / f"{run.name}.png")]) == 0
+    np.testing.assert_array_equal(cv2.imread(str(tmp_path / "plain.png")), cv2.imread(str(tmp_path / "packed.png")))

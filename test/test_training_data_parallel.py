@@ -116,9 +116,11 @@ def test_train_with_two_processes_logs_once_and_resumes(tmp_path: Path) -> None:
     assert steps == [1, 2, 3]  # rank 0 alone writes the log
     assert [json.loads(line)["step"] for line in (run / "val_log.jsonl").read_text().splitlines()] == [2, 3]
     assert json.loads((run / "settings.json").read_text())["settings"]["processes"] == 2
-    again = _train(run, 4)
+    # Resume from the run's own config file (every option as run), one flag overriding it.
+    again = subprocess.run([sys.executable, "-m", "zipmvs_ros.tools.train", "--config", str(run / "config.yaml"),
+                            "--steps", "4"], capture_output=True, text=True, timeout=600)
     assert again.returncode == 0, again.stderr[-3000:]
-    assert "resumed" in again.stderr
+    assert "resumed" in again.stderr and "steps 3 -> 4" in again.stderr
     steps = [json.loads(line)["step"] for line in (run / "train_log.jsonl").read_text().splitlines()]
     assert steps == [1, 2, 3, 4]
 

@@ -27,6 +27,11 @@ def parse_size(text: str) -> tuple[int, int]:
     return h, w
 
 
+def format_size(hw: tuple[int, int]) -> str:
+    """(H, W) -> 'HxW', the text :func:`parse_size` reads."""
+    return f"{int(hw[0])}x{int(hw[1])}"
+
+
 def parse_int_list(text: str) -> list[int]:
     """Parse '2,5,6' into [2, 5, 6]."""
     try:

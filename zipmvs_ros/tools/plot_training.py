@@ -1,12 +1,14 @@
 """zipmvs-plot-training: draw a run's loss curves (per level) and validation metrics as a PNG.
 
     zipmvs-plot-training runs/synth128 --out docs/img/loss_curve.png
-Drawn with OpenCV (no plotting library): log-scale loss, smoothed over a moving window.
+The training log is RUN_DIR/train_log.jsonl, or train_log.jsonl.xz as finished runs keep it in
+docs/training. Drawn with OpenCV (no plotting library): log-scale loss, smoothed over a moving window.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import lzma
 import math
 from pathlib import Path
 
@@ -115,9 +117,14 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     setup_logging()
     log = args.run_dir / "train_log.jsonl"
-    if not log.is_file():
-        return fail(f"{log} not found: is {args.run_dir} a zipmvs-train run directory?")
-    rows = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
+    packed = log.with_name(log.name + ".xz")
+    if log.is_file():
+        text = log.read_text(encoding="utf-8")
+    elif packed.is_file():
+        text = lzma.decompress(packed.read_bytes()).decode("utf-8")
+    else:
+        return fail(f"{log} (or {packed.name}) not found: is {args.run_dir} a zipmvs-train run directory?")
+    rows = [json.loads(line) for line in text.splitlines() if line.strip()]
     rows.sort(key=lambda r: r["step"])
     steps = np.array([r["step"] for r in rows], float)
     series = {}

@@ -11,17 +11,32 @@ RUN_DIR/best.pt (and --export-best). --processes N trains data-parallel in N loc
 (each with --threads threads and --workers data workers, the batch split between them): on a
 2-core CPU, 2 processes of 1 thread give more samples per second than 1 process of 2 threads.
 
-Example (the command behind the shipped weights is in docs/model.md):
+A run is a config file: --config FILE reads every option from a YAML file (option names are
+the long flags without '--'; flags on the command line override it), plus ``init-weights``:
+the commit, path and sha256 of the starting weights, fetched with ``git show`` into --init
+when that file is missing and checked against the hash either way. When the config's folder
+holds a resumable checkpoint.pt (an unfinished run committed to the tree) and --run-dir has
+none, the run folder is seeded from it. Every run writes its options to RUN_DIR/config.yaml;
+running again with that file (or the same flags) resumes the run. The records of the shipped
+weights are docs/training/<run>/config.yaml.
+
+Examples (run from the repository root):
+    zipmvs-train --config docs/training/crop192/config.yaml
     zipmvs-train --run-dir runs/mixed --steps 4000 --size 384x512 --crop 128x160 \
         --middlebury ../shared/data/middlebury_eval3_q --sevenscenes ../shared/data/sevenscenes_seq
 """
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import logging
+import lzma
+import shutil
+import subprocess
+from datetime import datetime, timezone
 from pathlib import Path
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 from torch.utils.data import ConcatDataset, Dataset
 
@@ -39,7 +54,8 @@ from zipmvs_ros.data.training_set import (
 from zipmvs_ros.errors import ConfigError, ZipMVSError
 from zipmvs_ros.model.checkpoint import load_model, read_checkpoint, save_checkpoint
 from zipmvs_ros.model.config import ZipMVSConfig
-from zipmvs_ros.tools.cli_common import fail, parse_size, setup_logging
+from zipmvs_ros.tools.cli_common import fail, format_size, parse_size, setup_logging
+from zipmvs_ros.tools.run_config import ParsedRun, dump_config, load_config, options_to_config, parse_with_config
 from zipmvs_ros.training.data_parallel import launch
 from zipmvs_ros.training.loss import LossWeights
 from zipmvs_ros.training.sample_cache import CachedDataset
@@ -53,6 +69,11 @@ VALIDATION_SEED_START = 900_000
 #: (Piano/PianoL, Playtable/PlaytableP) is split across training and validation.
 DEFAULT_MIDDLEBURY_VAL = "Adirondack,Pipes,Vintage"
 SOURCES = ("synthetic", "middlebury", "sevenscenes", "mvsnet")
+#: Config key (not an option) naming the starting weights: {commit, path, sha256}.
+INIT_WEIGHTS = "init-weights"
+#: Files of a run folder that make up its resumable state (train_log.jsonl may be committed
+#: compressed, as train_log.jsonl.xz).
+RUN_STATE_FILES = ("checkpoint.pt", "best.pt", "best.json", "train_log.jsonl", "val_log.jsonl")
 
 
 def parse_mix(text: str) -> dict[str, float]:
@@ -71,8 +92,19 @@ def parse_mix(text: str) -> dict[str, float]:
     return out
 
 
+def format_mix(mix: dict[str, float]) -> str:
+    """{"synthetic": 0.5, "middlebury": 0.25} -> "synthetic=0.5,middlebury=0.25" (read by :func:`parse_mix`)."""
+    return ",".join(f"{name}={weight!r}" for name, weight in mix.items())
+
+
+#: How parsed values of this parser's own types are written into a config file.
+FORMATTERS = {parse_size: format_size, parse_mix: format_mix}
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="zipmvs-train", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--config", type=Path, default=None,
+                   help="YAML file of options (names: the long flags without '--'); flags given here override it")
     p.add_argument("--run-dir", type=Path, required=True, help="output folder; an existing checkpoint there is resumed")
     p.add_argument("--steps", type=int, default=3000, help="total iterations (the paper's 24 epochs are scaled to this)")
     p.add_argument("--batch-size", type=int, default=2)
@@ -256,10 +288,104 @@ def _last_validation(run_dir: Path) -> dict[str, float]:
     return {**first, "score": record.get("score"), "step": record.get("step")}
 
 
+def _sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def fetch_init_weights(init: Path | None, spec: Any, repo: Path) -> None:
+    """Put the weights named by a config's ``init-weights`` ({commit, path, sha256}) at ``init``
+    (``git show COMMIT:PATH`` in ``repo`` when the file is missing) and check their sha256."""
+    if not isinstance(spec, dict) or set(spec) - {"commit", "path", "sha256"} or "sha256" not in spec:
+        raise ConfigError(f"{INIT_WEIGHTS} must be a mapping with sha256 (and commit, path), got {spec!r}")
+    if init is None:
+        raise ConfigError(f"{INIT_WEIGHTS} is given but init is not: set init to the file that holds them")
+    if not init.is_file():
+        if not spec.get("commit") or not spec.get("path"):
+            raise ConfigError(f"{init} is missing and {INIT_WEIGHTS} names no commit and path to get it from")
+        ref = f"{spec['commit']}:{spec['path']}"
+        try:
+            shown = subprocess.run(["git", "-C", str(repo), "show", ref], capture_output=True, check=False)
+        except OSError as exc:
+            raise ConfigError(f"cannot run git to get the initial weights {ref}: {exc}") from exc
+        if shown.returncode != 0:
+            raise ConfigError(f"git show {ref} failed ({shown.stderr.decode(errors='replace').strip()}); "
+                              f"fetch that commit (git fetch --unshallow) or put the weights at {init}")
+        init.parent.mkdir(parents=True, exist_ok=True)
+        tmp = init.with_name(init.name + ".tmp")
+        tmp.write_bytes(shown.stdout)
+        tmp.replace(init)
+        LOG.info("initial weights %s written to %s", ref, init)
+    digest = _sha256(init)
+    if digest != str(spec["sha256"]).lower():
+        raise ConfigError(f"{init} has sha256 {digest}, the config names {spec['sha256']} "
+                          f"({spec.get('commit', '?')}:{spec.get('path', '?')}); remove the file to fetch it again")
+
+
+def seed_from_committed_state(config_dir: Path, run_dir: Path) -> bool:
+    """Copy an unfinished run's committed state (checkpoint.pt beside its config) into a run
+    folder that has no checkpoint yet; a compressed train_log.jsonl.xz is unpacked. Returns
+    whether anything was copied."""
+    if not (config_dir / "checkpoint.pt").is_file() or (run_dir / "checkpoint.pt").exists():
+        return False
+    if config_dir.resolve() == run_dir.resolve():
+        return False
+    run_dir.mkdir(parents=True, exist_ok=True)
+    for name in RUN_STATE_FILES:
+        src = config_dir / name
+        if src.is_file():
+            shutil.copyfile(src, run_dir / name)
+        elif name.endswith(".jsonl") and (config_dir / f"{name}.xz").is_file():
+            (run_dir / name).write_bytes(lzma.decompress((config_dir / f"{name}.xz").read_bytes()))
+    LOG.info("resuming from the state committed in %s", config_dir)
+    return True
+
+
+def write_run_config(run: ParsedRun) -> Path:
+    """RUN_DIR/config.yaml: every option as this run uses it (and the file's ``init-weights``);
+    a changed option of an earlier start in the same folder is logged."""
+    args = run.options
+    mapping = {**options_to_config(build_parser(), args, FORMATTERS), **run.extras}
+    target = Path(args.run_dir) / "config.yaml"
+    if target.is_file():
+        try:
+            before = load_config(target)
+        except ConfigError:
+            before = {}
+        changed = sorted(k for k in mapping if k in before and before[k] != mapping[k])
+        if changed:
+            LOG.warning("options changed since the last start of %s: %s", args.run_dir,
+                        ", ".join(f"{k} {before[k]!r} -> {mapping[k]!r}" for k in changed))
+    stamp = datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+    header = (f"zipmvs-train options of this run (last started {stamp}"
+              + (f" from {run.path}" if run.path else "") + "). Resume: zipmvs-train --config THIS_FILE")
+    target.parent.mkdir(parents=True, exist_ok=True)
+    target.write_text(dump_config(mapping, header), encoding="utf-8")
+    return target
+
+
+def parse_run(argv: list[str] | None = None) -> ParsedRun:
+    """The run's options from the command line and its --config file (see the module doc)."""
+    return parse_with_config(build_parser, argv, extras=(INIT_WEIGHTS,))
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    try:
+        run = parse_run(argv)
+    except ZipMVSError as exc:
+        setup_logging()
+        return fail(str(exc))
+    args = run.options
     setup_logging(args.verbose)
     try:
+        if run.path is not None:
+            if INIT_WEIGHTS in run.extras:
+                fetch_init_weights(args.init, run.extras[INIT_WEIGHTS], run.path.parent)
+            seed_from_committed_state(run.path.parent, args.run_dir)
+        write_run_config(run)
         data = build_datasets(args)  # in the parent too: caches are rendered once, before any rank starts
         settings = _settings(args, data)
         settings.validate()
@@ -283,7 +409,7 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-__all__ = ["main", "build_parser", "build_datasets", "train_rank"]
+__all__ = ["main", "build_parser", "build_datasets", "parse_run", "train_rank", "FORMATTERS"]
 
 if __name__ == "__main__":
     raise SystemExit(main())

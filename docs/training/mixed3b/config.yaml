@@ -1,0 +1,52 @@
+# Mixed run 3b (2026-12-15, session 3, finished; beside run 3 on the second core, more real
+# share, for a weight soup): from the shipped weights of session 2 (commit 98e592e,
+# zipmvs_ros/weights/zipmvs.pt), with 7-Scenes read through its colour camera's intrinsics and
+# depth registered onto the colour grid (data/sevenscenes.py; sessions 1-2 trained on 7-Scenes with
+# the depth camera's K for the colour images). runs/mixed/cache holds the 800 synthetic 384x512
+# training scenes (rendered on first use).
+# Run from the repository root as: OMP_WAIT_POLICY=PASSIVE nice -n 5 zipmvs-train --config docs/training/mixed3b/config.yaml
+# Its checkpoints were never committed (config, logs and best.json are the record).
+run-dir: runs/mixed3b
+steps: 5000
+batch-size: 4
+lr: 0.0003
+size: 384x512
+views: 5
+family: mixed
+train-scenes: 800
+train-start: 0
+val-scenes: 12
+mvsnet: []
+no-synthetic: false
+middlebury: ../shared/data/middlebury_eval3_q
+middlebury-val: Adirondack,Pipes,Vintage
+sevenscenes: ../shared/data/sevenscenes_seq
+sevenscenes-val: 8
+crop: 128x160
+scale-range:
+- 0.7
+- 1.0
+no-augment: false
+mix: synthetic=0.4,middlebury=0.3,sevenscenes=0.3
+val-size: 256x320
+validate-every: 500
+no-gds: false
+ddr-spacing: adaptive
+bn-recalibrate: 40
+gds-choice-loss: true
+export-best: null
+cache-dir: runs/mixed/cache
+device: cpu
+threads: 1
+processes: 1
+workers: 1
+seed: 6
+checkpoint-every: 50
+init: runs/mixed3b/init.pt
+export: null
+no-progress: true
+verbose: false
+init-weights:
+  commit: 98e592e0a2c421ebea402ee3bd8f75dc9f14eb58
+  path: zipmvs_ros/weights/zipmvs.pt
+  sha256: 8f270d03b29e90339a2f04ae576df61b977b74ea22447bf28209a60f7d1477f0
