@@ -210,3 +210,16 @@ def test_the_run_dirs_config_resumes_with_the_same_options(tmp_path: Path, caplo
     with caplog.at_level(logging.WARNING):
         train.write_run_config(train.parse_run(["--config", str(written), "--steps", "3000"]))
     assert "steps 2400 -> 3000" in caplog.text
+
+
+def test_interpolate_reads_a_runs_data_options_from_its_config(tmp_path: Path) -> None:
+    from zipmvs_ros.tools import interpolate
+
+    path = REPO / "docs" / "training" / "crop192" / "config.yaml"
+    args = interpolate.parse_args(["--config", str(path), "--run-dir", str(tmp_path / "i"), "--a", "a.pt",
+                                   "--b", "b.pt", "c.pt"])
+    assert args.crop == (192, 256) and args.bn_recalibrate == 40 and args.train_scenes == 400
+    assert args.mix == {"synthetic": 0.5, "middlebury": 0.25, "sevenscenes": 0.25}
+    assert args.run_dir == tmp_path / "i" and args.b == [Path("b.pt"), Path("c.pt")]
+    with pytest.raises(SystemExit):
+        interpolate.parse_args(["--config", str(path)])  # --a and --b are required

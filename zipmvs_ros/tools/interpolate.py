@@ -10,6 +10,9 @@ RUN_DIR/alpha_<alpha>.pt, the scores to RUN_DIR/interpolation.json, and the best
 Example (A = the starting weights, B = a fine-tuned run's best):
     zipmvs-interpolate --a zipmvs_ros/weights/zipmvs.pt --b runs/mixed/best.pt --alphas 0,0.5,1 \\
         --run-dir runs/interp --size 384x512 --crop 128x160 --middlebury DIR --sevenscenes DIR
+With a run's data options from its config (flags given here override it):
+    zipmvs-interpolate --config docs/training/crop192/config.yaml --run-dir runs/interp \
+        --a zipmvs_ros/weights/zipmvs.pt --b runs/crop192/checkpoint.pt
 """
 from __future__ import annotations
 
@@ -25,6 +28,7 @@ from zipmvs_ros.errors import ConfigError, ZipMVSError
 from zipmvs_ros.model.checkpoint import read_checkpoint, save_checkpoint
 from zipmvs_ros.tools import train as train_tool
 from zipmvs_ros.tools.cli_common import fail, setup_logging
+from zipmvs_ros.tools.run_config import parse_with_config
 from zipmvs_ros.model.zipmvs import ZipMVS
 from zipmvs_ros.training.trainer import (
     RECALIBRATION_SEED_OFFSET,
@@ -52,8 +56,18 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    """The options; ``--config FILE`` (a zipmvs-train run config) supplies the data options of a
+    run, the flags given here override them."""
+    return parse_with_config(build_parser, argv, extras=(train_tool.INIT_WEIGHTS,)).options
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    try:
+        args = parse_args(argv)
+    except ZipMVSError as exc:
+        setup_logging()
+        return fail(str(exc))
     setup_logging(args.verbose)
     try:
         alphas = [float(a) for a in args.alphas.split(",") if a.strip()]
