@@ -223,3 +223,14 @@ def test_interpolate_reads_a_runs_data_options_from_its_config(tmp_path: Path) -
     assert args.run_dir == tmp_path / "i" and args.b == [Path("b.pt"), Path("c.pt")]
     with pytest.raises(SystemExit):
         interpolate.parse_args(["--config", str(path)])  # --a and --b are required
+
+
+@pytest.mark.skipif(shutil.which("git") is None, reason="needs the git command")
+def test_main_stops_when_the_initial_weights_cannot_be_had(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    path = _write(tmp_path, {"run-dir": str(tmp_path / "run"), "init": str(tmp_path / "init.pt"),
+                             train.INIT_WEIGHTS: {"commit": "0" * 40, "path": "zipmvs_ros/weights/zipmvs.pt",
+                                                  "sha256": "0" * 64}})
+    with caplog.at_level(logging.ERROR):
+        assert train.main(["--config", str(path)]) == 1
+    assert "git show " + "0" * 40 in caplog.text
+    assert not (tmp_path / "run").exists() and not (tmp_path / "init.pt").exists()

@@ -14,7 +14,8 @@ RUN_DIR/best.pt (and --export-best). --processes N trains data-parallel in N loc
 A run is a config file: --config FILE reads every option from a YAML file (option names are
 the long flags without '--'; flags on the command line override it), plus ``init-weights``:
 the commit, path and sha256 of the starting weights, fetched with ``git show`` into --init
-when that file is missing and checked against the hash either way. When the config's folder
+when that file is missing and checked against the hash either way (not needed, so not
+fetched, when the run resumes a checkpoint). When the config's folder
 holds a resumable checkpoint.pt (an unfinished run committed to the tree) and --run-dir has
 none, the run folder is seeded from it. Every run writes its options to RUN_DIR/config.yaml;
 running again with that file (or the same flags) resumes the run. The records of the shipped
@@ -382,9 +383,10 @@ def main(argv: list[str] | None = None) -> int:
     setup_logging(args.verbose)
     try:
         if run.path is not None:
-            if INIT_WEIGHTS in run.extras:
-                fetch_init_weights(args.init, run.extras[INIT_WEIGHTS], run.path.parent)
             seed_from_committed_state(run.path.parent, args.run_dir)
+            resuming = (Path(args.run_dir) / "checkpoint.pt").is_file()  # the initial weights are not read then
+            if INIT_WEIGHTS in run.extras and not resuming:
+                fetch_init_weights(args.init, run.extras[INIT_WEIGHTS], run.path.parent)
         write_run_config(run)
         data = build_datasets(args)  # in the parent too: caches are rendered once, before any rank starts
         settings = _settings(args, data)
