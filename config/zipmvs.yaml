@@ -16,6 +16,14 @@
       pose_tolerance_s: 0.5   # largest gap between the two poses interpolated at an image stamp
       max_pending: 10         # images waiting for their pose
       max_wait_s: 1.0         # then they are dropped (wall time)
+      reset_after: 3          # older stamps in a row that restart the buffers; a single one is dropped
+    pose_jump:
+      # consecutive poses faster than this are a discontinuity (SLAM relocalised, map reset):
+      # keyframes, waiting images and every estimate restart. 0 turns a test off.
+      max_speed_mps: 200.0
+      max_angular_speed_dps: 1000.0
+    input:
+      max_pixels: 25000000    # larger images / CameraInfo (H x W) are dropped before any allocation
     image:
       mono16_max: 65535       # mono16 value shown as white (4095 for a 12-bit sensor)
       transport: "raw"        # or "compressed": CompressedImage (jpeg/png) on <image>/compressed
@@ -77,4 +85,5 @@
     diagnostics:
       period_s: 1.0
       silence_s: 5.0       # no depth this long while inputs arrive: warn with the reason
+      stale_s: 3.0         # an input that was arriving and then not for this long: WARN (stale)
     log_throttle_s: 5.0

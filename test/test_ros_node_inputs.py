@@ -5,7 +5,8 @@ The bag is written from bags/space_flyaround's frames: images as jpeg on image_r
 poses as Odometry of ``world_T_body = world_T_cam @ inv(body_T_cam)`` for a camera looking along
 body +x and mounted 0.1 m ahead, 0.25 m up. With the same extrinsic as node parameters the points
 must come out where the bag's GT camera sees them: each point's z in the GT optical frame equals
-the depth of its pixel. One JPEG in the middle is garbage: dropped with a warning, counted.
+the depth of its pixel. One JPEG in the middle is garbage and one PNG (valid, black, 0.3 MB) declares
+10000 x 10000 pixels: both are dropped with a warning and counted, the PNG before it is decoded.
 """
 from __future__ import annotations
 
@@ -24,6 +25,7 @@ from zipmvs_ros.ros.conversions import stamp_to_ns
 from zipmvs_ros.ros.images import image_to_depth
 from zipmvs_ros.ros.pointcloud import pointcloud2_to_xyz_rgb
 from ros_helpers import OutputProbe, replay, start_node, stop_node
+from test_core_image_codec import black_png
 
 REPO = Path(__file__).resolve().parents[1]
 EXTRINSIC = ([0.1, 0.0, 0.25], [-0.5, 0.5, -0.5, 0.5])
@@ -47,6 +49,11 @@ def robot_bag(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, list]:
                     data=np.frombuffer(b"\xff\xd8\xff\xe0 truncated", dtype=np.uint8))
                 writer.write("/camera/image_raw/compressed", bad, stamp)
                 writer.write_camera_info("/camera/camera_info", f.K, f.hw, stamp, f.frame_id)
+                huge = writer.ts.types["sensor_msgs/msg/CompressedImage"](
+                    header=make_header(writer.ts, stamp + 10_000_000, f.frame_id), format="png",
+                    data=np.frombuffer(black_png(10000, 10000), dtype=np.uint8))
+                writer.write("/camera/image_raw/compressed", huge, stamp + 10_000_000)
+                writer.write_camera_info("/camera/camera_info", f.K, f.hw, stamp + 10_000_000, f.frame_id)
     return bag, frames
 
 
@@ -77,7 +84,7 @@ def test_compressed_odometry_and_extrinsic(robot_bag: tuple[Path, list], ctx: rc
             log_path.read_text()[-3000:]
         assert proc.poll() is None, log_path.read_text()[-3000:]
         out = replay(probe, bag)
-        assert f"published {4 * N_FRAMES + 2} messages" in out
+        assert f"published {4 * N_FRAMES + 4} messages" in out
         assert probe.spin_until(lambda: probe.values().get("jobs_pending") == "0"
                                 and probe.values().get("worker_busy") == "False"
                                 and len(probe.points) == probe.counter("depth_published"), 60.0)
@@ -89,6 +96,8 @@ def test_compressed_odometry_and_extrinsic(robot_bag: tuple[Path, list], ctx: rc
     assert status == 0 and "Traceback" not in log, log[-3000:]
     assert "listening on /camera/image_raw/compressed (compressed)" in log
     assert "image dropped: cannot decode" in log and int(values["dropped_decode_error"]) == 1
+    assert "declares 10000x10000 = 100 MP > input.max_pixels=25000000" in log
+    assert int(values["dropped_too_large"]) == 1
     assert values["omp_wait_policy"] == "PASSIVE" and "OMP_WAIT_POLICY=PASSIVE" in log
     assert int(values["rejected_pose"]) == 0 and int(values["feature_ranges"]) >= 1
     depth = [m for m in probe.depth if stamp_to_ns(m.header.stamp) in by_stamp]

@@ -451,11 +451,12 @@ def test_stamps_going_backwards_restart_the_buffers(node: RunningNode) -> None:
     resets = probe.counter("time_resets")
     start = node.mark()
     before_jump = probe.stamp_ns
-    probe.stamp_ns -= 20 * 10**9  # a looping bag: time jumps back 20 s
-    probe.publish_frame()
+    probe.stamp_ns -= 20 * 10**9  # a looping bag: time jumps back 20 s and goes on from there
+    for _ in range(3):  # sync.reset_after: a single older stamp is only dropped
+        probe.publish_frame()
     probe.wait_counter("time_resets", resets + 1)
-    line = node.wait_log("image stamps went backwards", start)
-    assert "keyframes and waiting images cleared" in line
+    line = node.wait_log("stamps went back to", start)
+    assert "(looping bag or restarted source): cleared" in line and "keyframe(s)" in line
     depth = probe.feed_until_depth(max_frames=5)  # keyframes start again; depth follows
     assert stamp_to_ns(depth.header.stamp) < before_jump
 

@@ -183,6 +183,14 @@ class FrameSync(Generic[T]):
                 self._last_released = pending.stamp_ns
         return out
 
+    def drop_waiting(self) -> int:
+        """Drop the waiting images and the duplicate memory, keep the poses; how many images were dropped."""
+        n = len(self._pending)
+        self._pending.clear()
+        self._recent.clear()
+        self._last_released = None
+        return n
+
     def clear(self) -> None:
         """Drop waiting images, poses and the duplicate memory."""
         self._pending.clear()

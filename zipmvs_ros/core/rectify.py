@@ -150,6 +150,16 @@ class CameraModel:
         """Effective binning factors (0 read as 1)."""
         return max(self.binning_x, 1), max(self.binning_y, 1)
 
+    def check_image_hw(self, hw: tuple[int, ...]) -> None:
+        """Raise InputError unless an image of (H, W) ``hw`` is the one this model describes."""
+        if tuple(int(v) for v in hw[:2]) != self.image_hw:
+            raise InputError(
+                f"image is {hw[0]}x{hw[1]} (HxW) but CameraInfo describes "
+                f"{self.image_hw[0]}x{self.image_hw[1]} (calibration {self.height}x{self.width}, binning "
+                f"{self.binning_x}x{self.binning_y}, roi {self.roi}); check that the image and CameraInfo "
+                "come from the same camera and resolution"
+            )
+
     @property
     def image_hw(self) -> tuple[int, int]:
         """(H, W) of the image this model describes, after ROI and binning."""
@@ -232,14 +242,7 @@ class Undistorter:
         image = np.asarray(image)
         if image.ndim not in (2, 3):
             raise InputError(f"image must be (H, W) or (H, W, C), got shape {image.shape}")
-        if tuple(image.shape[:2]) != self.model.image_hw:
-            m = self.model
-            raise InputError(
-                f"image is {image.shape[0]}x{image.shape[1]} (HxW) but CameraInfo describes "
-                f"{m.image_hw[0]}x{m.image_hw[1]} (calibration {m.height}x{m.width}, binning "
-                f"{m.binning_x}x{m.binning_y}, roi {m.roi}); check that the image and CameraInfo "
-                "come from the same camera and resolution"
-            )
+        self.model.check_image_hw(image.shape[:2])
         if self._maps is None:
             return image, self.K_out.copy()
         out = cv2.remap(image, self._maps[0], self._maps[1], self._interpolation, borderMode=cv2.BORDER_CONSTANT)

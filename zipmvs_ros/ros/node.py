@@ -40,14 +40,16 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
 from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import SetParametersResult
-from rclpy.clock import Clock, ClockType
+from rclpy.clock import Clock, ClockType, JumpThreshold, TimeJump
+from rclpy.duration import Duration
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
+from std_srvs.srv import Trigger
 
 from zipmvs_ros.core.depth_range import DepthRangeEstimator, MapCheck
-from zipmvs_ros.core.image_codec import DecodeError, decode_rgb
+from zipmvs_ros.core.image_codec import DecodeError, ImageTooLargeError, decode_rgb
 from zipmvs_ros.core.range_from_features import FeatureCache, FeatureRange
 from zipmvs_ros.errors import InputError, ZipMVSError
 from zipmvs_ros.core.frame import Frame
@@ -55,11 +57,14 @@ from zipmvs_ros.core.frame_sync import FrameSync, ImageEvent
 from zipmvs_ros.core.fusion import DepthView, fuse_view
 from zipmvs_ros.core.heap import retain_freed_memory
 from zipmvs_ros.core.keyframes import KeyframeBuffer, Reason, view_score
+from zipmvs_ros.core.pose_jumps import PoseJumpDetector
 from zipmvs_ros.core.poses import AddResult, camera_pose
 from zipmvs_ros.core.rectify import CameraModel, UndistorterCache
+from zipmvs_ros.core.stamp_guard import BackwardStampGuard, StampVerdict
 from zipmvs_ros.core.voxel_map import VoxelMap
 from zipmvs_ros.ros.camera_info import camera_info_to_model, pinhole_camera_info
 from zipmvs_ros.ros.conversions import stamp_to_ns
+from zipmvs_ros.ros.health import HealthFacts, assess, stale_inputs
 from zipmvs_ros.ros.images import UnsupportedEncodingError, array_to_image, depth_to_image, image_to_rgb
 from zipmvs_ros.ros.node_outputs import LatencyWindow, depth_points, diagnostics_message, process_rss_mb
 from zipmvs_ros.ros.node_silence import SilenceFacts, SilenceMonitor, silence_reasons
@@ -96,6 +101,7 @@ class Job:
     world_frame: str
     arrival_s: float  # monotonic time the reference image arrived
     features: FeatureRange | None = None  # depth range triangulated for this keyframe
+    generation: int = 0  # the node's restart count when it was made (older jobs update no estimate)
 
 
 class Counters:
@@ -111,8 +117,9 @@ class Counters:
 INPUT_COUNTERS = (
     "images", "poses", "camera_infos", "keyframes", "dropped_no_camera_info", "dropped_bad_encoding",
     "dropped_bad_image", "dropped_size_mismatch", "dropped_no_pose", "dropped_pending_overflow",
-    "dropped_duplicate", "dropped_decode_error", "rejected_camera_info", "rejected_pose", "time_resets",
+    "dropped_duplicate", "dropped_decode_error", "dropped_out_of_order", "dropped_too_large", "rejected_camera_info", "rejected_pose", "time_resets",
     "posed_frames", "keyframes_without_sources", "feature_ranges", "callback_errors", "silent_windows",
+    "pose_jumps", "manual_resets", "scene_depth_resets",
 )
 WORKER_COUNTERS = ("depth_published", "inference_failed", "memory_over_budget", "depth_saturated",
                    "confidence_collapsed", "points_empty")
@@ -170,16 +177,23 @@ class ZipMVSBase:
         self._last_output_s = float("-inf")
         self._last_range: tuple[float, float, str] = (cfg.depth_range.depth_min, cfg.depth_range.depth_max,
                                                       "parameters")
+        self._own_services: list[object] = []
+        self._last_arrival: dict[str, float] = {}  # input counter name -> monotonic time it last arrived
+        self._stale: set[str] = set()
+        self._generation = 0  # restarts so far; jobs of an older generation update no estimate
+        self._views_generation = 0  # generation of the fused views (worker thread)
         self._reset_state()
 
     def _reset_state(self) -> None:
         """Fresh buffers, estimates and the map (at setup and after deactivate)."""
         cfg = self.config
+        self._generation += 1
         self._sync: FrameSync[ImageItem] = FrameSync(cfg.pose_tolerance_ns, cfg.max_pending, cfg.max_wait_s)
+        self._jumps = PoseJumpDetector(cfg.max_speed_mps, cfg.max_angular_speed_dps)
+        self._image_stamps = BackwardStampGuard(cfg.reset_after)
+        self._pose_stamps = BackwardStampGuard(cfg.reset_after)
         self._keyframes = KeyframeBuffer(cfg.keyframes_max_size, cfg.min_translation_ratio, cfg.min_rotation_deg,
-                                         initial_scene_depth=float(np.sqrt(cfg.depth_range.depth_min
-                                                                           * cfg.depth_range.depth_max)),
-                                         eviction=cfg.eviction)
+                                         initial_scene_depth=self._initial_scene_depth(), eviction=cfg.eviction)
         self._features = FeatureCache(cfg.features, max_frames=cfg.keyframes_max_size + 2)
         self._feature_depth: float | None = None
         with self._range_lock:
@@ -191,6 +205,78 @@ class ZipMVSBase:
         self._best_source_score = float("nan")
         self._saturation = ""
         self._busy_since: float | None = None
+
+    def _initial_scene_depth(self) -> float:
+        """Scene depth before anything is estimated: the geometric mean of depth.min and depth.max."""
+        return float(np.sqrt(self.config.depth_range.depth_min * self.config.depth_range.depth_max))
+
+    def _clamp_depth(self, depth: float) -> float:
+        """A derived depth clamped to [depth.min, depth.max]."""
+        cfg = self.config.depth_range
+        return float(min(max(depth, cfg.depth_min), cfg.depth_max))
+
+    def _restart(self, *, clear_poses: bool) -> str:
+        """Start again from nothing: keyframes, waiting images and every estimate derived from them
+        (scene depth, depth ranges, features; the worker drops the fused views and the map).
+
+        Returns what was cleared, for the caller's one log line.
+        """
+        n_keyframes = len(self._keyframes)
+        n_waiting = len(self._sync)
+        if clear_poses:
+            self._sync.clear()
+        else:
+            self._sync.drop_waiting()
+        self._keyframes.clear()
+        self._keyframes.set_scene_depth(self._initial_scene_depth())
+        self._features.clear()
+        self._feature_depth = None
+        with self._range_lock:
+            self._depth_range.reset()
+        self._motion = (float("nan"), float("nan"))
+        self._best_source_score = float("nan")
+        self._saturation = ""
+        self._silence_reason = ""
+        self._generation += 1
+        self._silence.output(time.monotonic(), self._counts())
+        poses = "the pose history, " if clear_poses else ""
+        return (f"cleared {n_keyframes} keyframe(s), {n_waiting} waiting image(s), {poses}the scene depth and "
+                "depth range estimates")
+
+    def _on_reset(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        """``~/reset`` (std_srvs/Trigger): the same restart as after a pose jump, on demand."""
+        try:
+            summary = self._restart(clear_poses=True)
+            self._jumps.reset()
+            self._in.inc("manual_resets")
+            self.get_logger().warning(f"reset requested on {self.resolve_service_name('~/reset')}: {summary}")
+            response.success, response.message = True, summary
+        except Exception as err:  # noqa: BLE001 - a service callback must not end spin()
+            self._in.inc("callback_errors")
+            response.success, response.message = False, f"reset failed: {type(err).__name__}: {err}"
+        return response
+
+    def _time_reset(self, what: str, *, clear_poses: bool) -> None:
+        """Time really went back (looping bag, restarted driver, /clock): restart, follow the new time."""
+        self._in.inc("time_resets")
+        summary = self._restart(clear_poses=clear_poses)
+        self._image_stamps.reset()
+        self._pose_stamps.reset()
+        self._jumps.reset()
+        self.get_logger().warning(f"{what} (looping bag or restarted source): {summary}",
+                                  throttle_duration_sec=self._throttle_s)
+
+    def _on_clock_jump(self, jump: TimeJump) -> None:
+        """/clock (use_sim_time) went back: a replay restarted; every buffer restarts with it."""
+        if jump.delta.nanoseconds < 0:
+            self._time_reset(f"the clock jumped back by {-jump.delta.nanoseconds / 1e9:.3g} s", clear_poses=True)
+
+    def _drop_out_of_order(self, what: str, stamp_ns: int, guard: BackwardStampGuard) -> None:
+        self._in.inc("dropped_out_of_order")
+        self.get_logger().warning(
+            f"{what} dropped: stamp {stamp_ns} ns is older than the newest {guard.newest_ns} ns (out of order; "
+            f"{self.config.reset_after} older stamps in a row, going forward, restart the buffers)",
+            throttle_duration_sec=self._throttle_s)
 
     def _configure(self) -> None:
         """Load the weights, check the memory plan, create the publishers."""
@@ -227,6 +313,10 @@ class ZipMVSBase:
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         self._own_timers = [self.create_timer(HOUSEKEEPING_S, self._guarded(self._housekeeping), clock=steady),
                         self.create_timer(cfg.diagnostics_period_s, self._publish_diagnostics, clock=steady)]
+        self._own_services = [self.create_service(Trigger, "~/reset", self._on_reset)]
+        self._clock_jump = self.get_clock().create_jump_callback(
+            JumpThreshold(min_forward=None, min_backward=Duration(nanoseconds=-1), on_clock_change=False),
+            post_callback=self._guarded(self._on_clock_jump))
         self._silence.output(time.monotonic(), self._counts())
         self._last_output_s = float("-inf")
         self.get_logger().info(f"listening on {self.image_topic()} ({cfg.image_transport}), "
@@ -239,7 +329,12 @@ class ZipMVSBase:
             self.destroy_subscription(s)  # type: ignore[arg-type]
         for t in self._own_timers:
             self.destroy_timer(t)  # type: ignore[arg-type]
-        self._input_subscriptions, self._own_timers = [], []
+        for srv in self._own_services:
+            self.destroy_service(srv)  # type: ignore[arg-type]
+        if getattr(self, "_clock_jump", None) is not None:
+            self._clock_jump.unregister()
+            self._clock_jump = None
+        self._input_subscriptions, self._own_timers, self._own_services = [], [], []
         self.close(timeout_s)
         self._reset_state()
 
@@ -292,10 +387,21 @@ class ZipMVSBase:
                                         f"{type(err).__name__}: {err}", throttle_duration_sec=self._throttle_s)
         return run
 
+    def _arrived(self, name: str) -> float:
+        """Count an arriving input and note when it came (for the stale check); monotonic now."""
+        now = time.monotonic()
+        self._in.inc(name)
+        self._last_arrival[name] = now
+        return now
+
     def _on_camera_info(self, msg: CameraInfo) -> None:
-        self._in.inc("camera_infos")
+        self._arrived("camera_infos")
         try:
             model = camera_info_to_model(msg)
+            h, w = model.image_hw
+            if h * w > self.config.max_pixels:
+                raise InputError(f"it describes {w}x{h} images = {h * w / 1e6:.4g} MP > input.max_pixels="
+                                 f"{self.config.max_pixels}; not used")
         except InputError as err:
             self._in.inc("rejected_camera_info")
             self.get_logger().warning(f"CameraInfo dropped: {err}", throttle_duration_sec=self._throttle_s)
@@ -303,19 +409,26 @@ class ZipMVSBase:
         self._camera = model
 
     def _on_pose(self, msg: PoseStamped | PoseWithCovarianceStamped | Odometry) -> None:
-        self._in.inc("poses")
+        self._arrived("poses")
         try:
             stamp_ns, world_T_body = pose_msg_to_matrix(msg)
+            verdict = self._pose_stamps.check(stamp_ns)
+            if verdict is StampVerdict.DROP:
+                self._drop_out_of_order("pose", stamp_ns, self._pose_stamps)
+                return
+            if verdict is StampVerdict.RESET:
+                self._time_reset(f"pose stamps went back to {stamp_ns} ns", clear_poses=True)
+                self._pose_stamps.check(stamp_ns)
+            jump = self._jumps.check(stamp_ns, world_T_body)
+            if jump is not None:
+                self._on_pose_jump(stamp_ns, jump.describe())
             result = self._sync.add_pose(stamp_ns, world_T_body)
         except InputError as err:
             self._in.inc("rejected_pose")
             self.get_logger().warning(f"pose dropped: {err}", throttle_duration_sec=self._throttle_s)
             return
-        if result is AddResult.RESET:
-            self._in.inc("time_resets")
-            self.get_logger().warning(
-                "pose stamps went backwards (looping bag or restarted source): pose history restarted",
-                throttle_duration_sec=self._throttle_s)
+        if result is AddResult.RESET:  # a new timeline the image stamps confirmed first
+            self.get_logger().info(f"pose history restarted at {stamp_ns} ns")
         frame = msg.header.frame_id
         if frame:
             self._world_frame = frame
@@ -324,10 +437,26 @@ class ZipMVSBase:
                                       f"'{self._world_frame}'", throttle_duration_sec=self._throttle_s)
         self._release_ready()
 
+    def _on_pose_jump(self, stamp_ns: int, what: str) -> None:
+        """A pose discontinuity: restart keyframes and estimates from the new pose, say so once."""
+        self._in.inc("pose_jumps")
+        summary = self._restart(clear_poses=True)
+        cfg = self.config
+        self.get_logger().warning(
+            f"pose jump at {stamp_ns} ns (#{self._in.values['pose_jumps']}): the pose {what}, beyond "
+            f"pose_jump.max_speed_mps={cfg.max_speed_mps:g} / max_angular_speed_dps={cfg.max_angular_speed_dps:g} "
+            f"(relocalised or restarted pose source?): {summary}; starting again from this pose",
+            throttle_duration_sec=self._throttle_s)
+
     def _on_image(self, msg: Image) -> None:
-        arrival = time.monotonic()
-        self._in.inc("images")
+        arrival = self._arrived("images")
         if not self._has_camera_info():
+            return
+        if msg.height * msg.width > self.config.max_pixels:
+            self._in.inc("dropped_too_large")
+            self.get_logger().warning(f"image dropped: it is {msg.width}x{msg.height} = "
+                                      f"{msg.height * msg.width / 1e6:.4g} MP > input.max_pixels="
+                                      f"{self.config.max_pixels}", throttle_duration_sec=self._throttle_s)
             return
         try:
             rgb = image_to_rgb(msg, self.config.mono16_max)
@@ -342,12 +471,15 @@ class ZipMVSBase:
         self._accept(rgb, stamp_to_ns(msg.header.stamp), msg.header.frame_id, arrival)
 
     def _on_compressed(self, msg: CompressedImage) -> None:
-        arrival = time.monotonic()
-        self._in.inc("images")
+        arrival = self._arrived("images")
         if not self._has_camera_info():
             return
         try:
-            rgb = decode_rgb(msg.data, msg.format)
+            rgb = decode_rgb(msg.data, msg.format, self.config.max_pixels)
+        except ImageTooLargeError as err:
+            self._in.inc("dropped_too_large")
+            self.get_logger().warning(f"image dropped: {err}", throttle_duration_sec=self._throttle_s)
+            return
         except DecodeError as err:
             self._in.inc("dropped_decode_error")
             self.get_logger().warning(f"image dropped: {err}", throttle_duration_sec=self._throttle_s)
@@ -367,7 +499,16 @@ class ZipMVSBase:
         camera = self._camera
         if camera is None:
             return
+        verdict = self._image_stamps.check(stamp_ns)
+        if verdict is StampVerdict.DROP:
+            self._drop_out_of_order("image", stamp_ns, self._image_stamps)
+            return
+        if verdict is StampVerdict.RESET:
+            self._time_reset(f"image stamps went back to {stamp_ns} ns: keyframes and waiting images cleared",
+                             clear_poses=False)
+            self._image_stamps.check(stamp_ns)
         try:
+            camera.check_image_hw(rgb.shape)  # before any map is built for a CameraInfo that may lie
             rect, K = self._undistorters.get(camera)(rgb)
         except InputError as err:
             self._in.inc("dropped_size_mismatch")
@@ -379,13 +520,8 @@ class ZipMVSBase:
             self.get_logger().warning(f"image dropped: stamp {stamp_ns} ns was already received (duplicate frame)",
                                       throttle_duration_sec=self._throttle_s)
             return
-        if adm.event is ImageEvent.RESET:
-            self._in.inc("time_resets")
-            self.get_logger().warning(
-                f"image stamps went backwards to {stamp_ns} ns (looping bag or restarted camera): "
-                "keyframes and waiting images cleared", throttle_duration_sec=self._throttle_s)
-            self._keyframes.clear()
-            self._features.clear()
+        if adm.event is ImageEvent.RESET:  # not expected: the stamp guard accepts no older stamp
+            self._restart(clear_poses=False)
         if adm.dropped:
             self._in.inc("dropped_pending_overflow", len(adm.dropped))
             self.get_logger().warning(
@@ -414,7 +550,8 @@ class ZipMVSBase:
         if self._feature_depth is not None:
             return self._feature_depth
         with self._range_lock:
-            return self._depth_range.scene_depth
+            depth = self._depth_range.scene_depth
+        return None if depth is None else self._clamp_depth(depth)
 
     def _admit(self, item: ImageItem, stamp_ns: int, arrival_s: float, world_T_body: np.ndarray) -> None:
         cfg = self.config
@@ -445,7 +582,7 @@ class ZipMVSBase:
             self.get_logger().debug(f"keyframe {stamp_ns} has {len(sources)} usable sources, needs {cfg.min_sources}")
             return
         if self._worker is not None and self._worker.submit(Job(frame, sources, self._world_frame, arrival_s,
-                                                                features)):
+                                                                features, self._generation)):
             stats = self._worker.stats()
             self.get_logger().warning(
                 f"inference (median {self._inference_s.percentile(50):.2g} s) is slower than keyframes arrive: "
@@ -460,8 +597,8 @@ class ZipMVSBase:
         features = self._features.depth_range(frame, partners)
         if features is not None:
             self._in.inc("feature_ranges")
-            self._feature_depth = features.median
-            self._keyframes.set_scene_depth(features.median)
+            self._feature_depth = self._clamp_depth(features.median)
+            self._keyframes.set_scene_depth(self._feature_depth)
         return features
 
     def _on_set_parameters(self, params: list[Parameter]) -> SetParametersResult:
@@ -478,8 +615,8 @@ class ZipMVSBase:
     def _process(self, job: Job) -> None:
         cfg = self.config
         estimator = self._estimator
-        if estimator is None:
-            return
+        if estimator is None or job.generation != self._generation:
+            return  # no network, or made before a restart: its frames belong to a forgotten trajectory
         with self._range_lock:
             d_min, d_max = self._depth_range.current(job.features)
         self._last_range = (d_min, d_max, "features" if job.features is not None else cfg.depth_range.mode)
@@ -488,11 +625,13 @@ class ZipMVSBase:
             result = estimator.estimate(job.ref, job.sources, d_min, d_max)
         finally:
             self._busy_since = None
+        current = job.generation == self._generation  # no restart while it ran: its map may update estimates
         with self._range_lock:
-            check = self._depth_range.update(result.depth, result.confidence, (d_min, d_max))
+            check = self._depth_range.update(result.depth, result.confidence, (d_min, d_max)) if current else None
         if self._stopping.is_set() or not self.context.ok():
             return
-        self._report_map(check, d_min, d_max)
+        if check is not None:
+            self._report_map(check, d_min, d_max)
         ref = job.ref
         stamp, frame_id = ref.stamp_ns, ref.frame_id
         self._pub_depth.publish(depth_to_image(result.depth, stamp, frame_id))
@@ -520,7 +659,7 @@ class ZipMVSBase:
                                           f"{cfg.points_min_confidence:g} (highest {float(conf.max()):.3g})",
                                           throttle_duration_sec=self._throttle_s)
         self._last_output_s = time.monotonic()
-        if self._map is not None:
+        if self._map is not None and current:
             self._update_map(job, result, conf)
 
     def _report_map(self, check: MapCheck, d_min: float, d_max: float) -> None:
@@ -547,6 +686,11 @@ class ZipMVSBase:
     def _update_map(self, job: Job, result: DepthResult, conf: np.ndarray) -> None:
         """Fuse the new depth map against its sources' maps and add the consistent points to the map."""
         cfg = self.config
+        if job.generation != self._views_generation:  # a restart: the old views live in another trajectory
+            self._views.clear()
+            if self._map is not None:
+                self._map.clear()
+            self._views_generation = job.generation
         view = DepthView(result.depth, conf, result.K, job.ref.world_T_cam, job.ref.image)
         sources = [self._views[s.stamp_ns] for s in job.sources if s.stamp_ns in self._views]
         fused = fuse_view(view, sources, cfg.map_fusion)
@@ -604,6 +748,24 @@ class ZipMVSBase:
             f"no depth published for {self.config.silence_s:g} s while inputs arrive ({delta.get('images', 0)} "
             f"images, {delta.get('poses', 0)} poses, {delta.get('camera_infos', 0)} CameraInfo): "
             f"{self._silence_reason}")
+        self._forget_gating_scene_depth(delta)
+
+    def _forget_gating_scene_depth(self, delta: dict[str, int]) -> None:
+        """A whole silent window of posed frames and no keyframe, with a scene depth that was estimated:
+        that estimate may be what stops the keyframes (a far scene depth makes every motion look
+        small), so it is forgotten; the next keyframes measure it again."""
+        initial = self._initial_scene_depth()
+        if delta.get("posed_frames", 0) == 0 or delta.get("keyframes", 0) or self._keyframes.scene_depth == initial:
+            return
+        old = self._keyframes.scene_depth
+        self._feature_depth = None
+        with self._range_lock:
+            self._depth_range.reset()
+        self._keyframes.set_scene_depth(initial)
+        self._in.inc("scene_depth_resets")
+        self.get_logger().warning(f"no keyframe for {self.config.silence_s:g} s at the estimated scene depth "
+                                  f"{old:.4g} m: estimate dropped, keyframes are spaced for {initial:.4g} m "
+                                  "until features measure it again")
 
     def diagnostics_values(self) -> dict[str, object]:
         """Every counter and gauge published on /diagnostics."""
@@ -641,22 +803,37 @@ class ZipMVSBase:
     def _publish_diagnostics(self) -> None:
         try:
             values = self.diagnostics_values()
-            counts = {k: int(v) for k, v in values.items() if k.startswith("dropped") or k.endswith("failed")
+            errors = ("callback_errors", "inference_failed")
+            counts = {k: int(v) for k, v in values.items() if k.startswith("dropped") or k in errors
                       or k.startswith("rejected") or k in ("depth_saturated", "confidence_collapsed",
                                                             "points_empty", "silent_windows")}
-            grown = sorted(k for k, v in counts.items() if v > self._last_snapshot.get(k, 0))
+            grown = {k: v - self._last_snapshot.get(k, 0) for k, v in counts.items()
+                     if v > self._last_snapshot.get(k, 0)}
             self._last_snapshot = counts
-            level, message = DiagnosticStatus.OK, "running"
-            if grown:
-                level, message = DiagnosticStatus.WARN, "since last report: " + ", ".join(grown)
-            if self._out.values["depth_published"] == 0:
-                message = "waiting for keyframes" if not grown else message
-            if self._silence_reason:
-                level, message = DiagnosticStatus.WARN, f"no depth: {self._silence_reason}"
+            facts = HealthFacts(
+                now_s=time.monotonic(), counts=self._in.values, last_arrival_s=dict(self._last_arrival),
+                topics={"images": self.image_topic(), "poses": self.resolve_topic_name("pose"),
+                        "camera_infos": self.resolve_topic_name("camera_info")},
+                stale_s=self.config.stale_s, errors={k: v for k, v in grown.items() if k in errors},
+                drops=sorted(k for k in grown if k not in errors), depth_published=self._out.values["depth_published"],
+                last_depth_s=self._last_output_s, silence_s=self.config.silence_s, silence_reason=self._silence_reason)
+            self._report_stale(facts)
+            level, message = assess(facts)
             self._pub_diag.publish(diagnostics_message(self.get_clock().now().to_msg(), f"{self.get_name()}: depth",
-                                                       self.get_fully_qualified_name(), level, message, values))
+                                                       self.get_fully_qualified_name(), bytes([level]), message,
+                                                       values))
         except Exception as err:  # noqa: BLE001 - diagnostics must never stop the executor
             self.get_logger().error(f"diagnostics failed: {err}", throttle_duration_sec=self._throttle_s)
+
+    def _report_stale(self, facts: HealthFacts) -> None:
+        """Log once when an input that was flowing goes stale, and once when it flows again."""
+        stale = stale_inputs(facts)
+        for name in sorted(set(stale) - self._stale):
+            self.get_logger().warning(f"input stale: no {name} on {facts.topics[name]} for {stale[name]:.1f} s "
+                                      f"(diagnostics.stale_s={self.config.stale_s:g}); is the source still running?")
+        for name in sorted(self._stale - set(stale)):
+            self.get_logger().info(f"input flowing again: {name} on {facts.topics[name]}")
+        self._stale = set(stale)
 
     def close(self, timeout_s: float = 10.0) -> None:
         """Stop the worker (waits for the inference in progress, at most ``timeout_s``)."""

@@ -74,9 +74,12 @@ def silence_reasons(delta: Mapping[str, int], facts: SilenceFacts) -> list[str]:
         out.append(f"{d['dropped_no_camera_info']} image(s) dropped: no valid CameraInfo on {facts.camera_info_topic}"
                    + (f" ({d['rejected_camera_info']} CameraInfo rejected)" if get("rejected_camera_info", 0) else ""))
     undecodable = sum(get(k, 0) for k in ("dropped_bad_encoding", "dropped_bad_image", "dropped_size_mismatch",
-                                            "dropped_decode_error"))
+                                            "dropped_decode_error", "dropped_too_large"))
     if undecodable:
         out.append(f"{undecodable} image(s) could not be used (encoding, size or corrupt data; see the warnings)")
+    if get("dropped_out_of_order", 0):
+        out.append(f"{d['dropped_out_of_order']} image(s) or pose(s) dropped: stamps older than the newest "
+                   "(out of order; see the warnings)")
     if get("dropped_no_pose", 0):
         out.append(f"{d['dropped_no_pose']} image(s) had no pose within {facts.pose_tolerance_s:g} s of their stamp "
                    f"on {facts.pose_topic} ({get('poses', 0)} pose(s) received, "

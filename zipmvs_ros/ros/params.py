@@ -56,6 +56,16 @@ SPECS: tuple[ParamSpec, ...] = (
               "interpolated between (s)", low=0.0, high=60.0),
     ParamSpec("sync.max_pending", 10, "most images waiting for their pose", low=1, high=1000),
     ParamSpec("sync.max_wait_s", 1.0, "longest an image waits for its pose (s, wall time)", low=0.001, high=60.0),
+    ParamSpec("sync.reset_after", 3, "stamps older than the newest, in a row and going forward among "
+              "themselves, that restart the buffers (looping bag, restarted driver); a single older stamp is "
+              "dropped", low=1, high=1000),
+    ParamSpec("pose_jump.max_speed_mps", 200.0, "consecutive poses implying a faster motion (m/s) are a "
+              "discontinuity (relocalisation, map reset): keyframes and estimates restart; 0: off", low=0.0, high=1e9),
+    ParamSpec("pose_jump.max_angular_speed_dps", 1000.0, "consecutive poses implying a faster turn (deg/s) are "
+              "a discontinuity; 0: off", low=0.0, high=1e9),
+    ParamSpec("input.max_pixels", 25_000_000, "images and CameraInfo describing more pixels (H x W) are "
+              "dropped before anything is allocated for them (compressed images: the size their header declares)",
+              low=256, high=2_000_000_000),
     ParamSpec("image.mono16_max", 65535, "mono16 value shown as white (4095 for a 12-bit sensor)",
               low=1, high=65535),
     ParamSpec("input_qos.reliability", "best_effort", "reliability of the input subscriptions "
@@ -130,6 +140,8 @@ SPECS: tuple[ParamSpec, ...] = (
     ParamSpec("diagnostics.period_s", 1.0, "period of /diagnostics (s)", low=0.01, high=3600.0),
     ParamSpec("diagnostics.silence_s", 5.0, "when inputs arrive but no depth was published for this long "
               "(s), warn with the reason", low=0.1, high=3600.0),
+    ParamSpec("diagnostics.stale_s", 3.0, "an input that was arriving and then not for this long (s) is stale: "
+              "/diagnostics WARN and one warning", low=0.01, high=3600.0),
     ParamSpec("log_throttle_s", 5.0, "shortest interval between two warnings of one kind (s)",
               low=0.0, high=3600.0),
 )
@@ -149,6 +161,10 @@ class NodeConfig:
     pose_tolerance_ns: int
     max_pending: int
     max_wait_s: float
+    reset_after: int
+    max_speed_mps: float
+    max_angular_speed_dps: float
+    max_pixels: int
     mono16_max: int
     image_transport: str
     input_reliability: str
@@ -183,6 +199,7 @@ class NodeConfig:
     map_publish_every: int
     diagnostics_period_s: float
     silence_s: float
+    stale_s: float
     log_throttle_s: float
 
 
@@ -297,6 +314,10 @@ def config_from_values(values: Mapping[str, Any]) -> NodeConfig:
         pose_tolerance_ns=int(round(v["sync.pose_tolerance_s"] * 1e9)),
         max_pending=v["sync.max_pending"],
         max_wait_s=v["sync.max_wait_s"],
+        reset_after=v["sync.reset_after"],
+        max_speed_mps=v["pose_jump.max_speed_mps"],
+        max_angular_speed_dps=v["pose_jump.max_angular_speed_dps"],
+        max_pixels=v["input.max_pixels"],
         mono16_max=v["image.mono16_max"],
         image_transport=v["image.transport"],
         input_reliability=v["input_qos.reliability"],
@@ -331,6 +352,7 @@ def config_from_values(values: Mapping[str, Any]) -> NodeConfig:
         map_publish_every=v["map.publish_every"],
         diagnostics_period_s=v["diagnostics.period_s"],
         silence_s=v["diagnostics.silence_s"],
+        stale_s=v["diagnostics.stale_s"],
         log_throttle_s=v["log_throttle_s"],
     )
 
