@@ -33,8 +33,13 @@ from rosbags.typesys.store import Typestore
 from zipmvs_ros.core.camera import invert_pose, validate_intrinsics, validate_pose
 from zipmvs_ros.core.image_codec import FORMATS, decode_rgb, encode_rgb
 from zipmvs_ros.errors import BagError, InputError
+
+
+class DamagedBagError(BagError):
+    """A bag holds chunks whose checksum does not match (damaged data inside an intact structure)."""
 from zipmvs_ros.core.frame import Frame
 from zipmvs_ros.core.poses import quat_to_rotmat, rotmat_to_quat
+from zipmvs_ros.data.mcap_integrity import McapIntegrity, check_mcap, stamp_chunk_crcs
 
 LOG = logging.getLogger(__name__)
 
@@ -356,10 +361,12 @@ class BagWriter:
         self._open = True
 
     def close(self) -> None:
-        """Finish the MCAP file (index, summary) and write metadata.yaml."""
+        """Finish the MCAP file (index, summary), write its chunk CRCs and metadata.yaml."""
         if self._open:
             self._writer.close()
             self._open = False
+            for mcap in sorted(self.path.glob("*.mcap")):  # rosbags writes CRC 0: "not computed"
+                stamp_chunk_crcs(mcap)
 
     def abort(self) -> None:
         """Drop a partly written bag (used when an exception interrupts writing)."""
@@ -587,14 +594,92 @@ def _select(reader: Reader, path: Path, topics: Sequence[str] | None) -> list[An
     return [c for c in reader.connections if c.topic in set(topics)]
 
 
+def check_bag(path: str | Path) -> list[McapIntegrity]:
+    """Check the chunk CRCs of every .mcap file of a bag (see :mod:`zipmvs_ros.data.mcap_integrity`).
+
+    Raises:
+        BagError: missing bag, or a file whose summary cannot be read.
+    """
+    p = _resolve(path)
+    files = [p] if p.is_file() else sorted(p.glob("*.mcap"))
+    return [check_mcap(f) for f in files if f.suffix == ".mcap"]
+
+
+def damaged_ranges(checks: Sequence[McapIntegrity]) -> list[tuple[int, int]]:
+    """Log-time ranges [start_ns, end_ns] of the damaged chunks, sorted."""
+    return sorted((c.start_ns, c.end_ns) for m in checks for c in m.damaged)
+
+
+@dataclass(frozen=True)
+class DamagePlan:
+    """What a reader leaves out of a damaged bag (see :func:`plan_damaged`).
+
+    Attributes:
+        exclude: log-time ranges [first, last] (ns) of the damaged chunks, for :func:`iter_bag`.
+        chunks: number of damaged chunks.
+        messages: messages in them.
+        description: one line naming them ("" when none).
+    """
+
+    exclude: tuple[tuple[int, int], ...] = ()
+    chunks: int = 0
+    messages: int = 0
+    description: str = ""
+
+
+def plan_damaged(path: str | Path, skip_damaged: bool) -> DamagePlan:
+    """Check a bag's chunk CRCs: raise on damage, or (``skip_damaged``) plan to read around it.
+
+    Chunks without a stored CRC (bags from other writers) cannot be checked: logged once.
+
+    Raises:
+        DamagedBagError: a chunk is damaged and ``skip_damaged`` is False; the message names its
+            byte and log-time range.
+    """
+    checks = check_bag(path)
+    unchecked = sum(c.unchecked for c in checks)
+    if unchecked:
+        LOG.warning("%s: %d chunk(s) carry no CRC (written without one): damage inside them cannot be detected",
+                    path, unchecked)
+    text = "; ".join(c.describe_damage() for c in checks if c.damaged)
+    if not text:
+        return DamagePlan()
+    if not skip_damaged:
+        raise DamagedBagError(f"bag {path} is damaged: {text}; copy or record it again, or pass --skip-damaged "
+                              "to go on without the messages of those chunks")
+    plan = DamagePlan(tuple(damaged_ranges(checks)), sum(len(c.damaged) for c in checks),
+                      sum(c.damaged_messages for c in checks), text)
+    LOG.warning("skipping %d damaged chunk(s), %d message(s): %s", plan.chunks, plan.messages, text)
+    return plan
+
+
+def _windows(start_ns: int | None, stop_ns: int | None, exclude: Sequence[tuple[int, int]]
+             ) -> list[tuple[int | None, int | None]]:
+    """[start, stop) windows of log time that avoid every excluded [first, last] range."""
+    out: list[tuple[int | None, int | None]] = []
+    lo = start_ns
+    for first, last in sorted(exclude):
+        if lo is None or first > lo:
+            out.append((lo, first if stop_ns is None else min(first, stop_ns)))
+        lo = last + 1 if lo is None else max(lo, last + 1)
+    out.append((lo, stop_ns))
+    return [(a, b) for a, b in out if a is None or b is None or a < b]
+
+
 def iter_bag(path: str | Path, topics: Sequence[str] | None = None, *,
-             start_ns: int | None = None, stop_ns: int | None = None) -> Iterator[BagRecord]:
+             start_ns: int | None = None, stop_ns: int | None = None,
+             exclude: Sequence[tuple[int, int]] = ()) -> Iterator[BagRecord]:
     """Yield the bag's messages in log-time order as raw CDR bytes.
+
+    A chunk whose CRC does not match is an error when read (rosbags checks the stored CRC; every
+    writer here stores it). Pass its log-time range in ``exclude`` (see :func:`check_bag`,
+    :func:`damaged_ranges`) to read around it.
 
     Args:
         path: rosbag2 directory, bare .mcap file, or metadata.yaml.
         topics: only these topics (all when None); a topic missing from the bag is an error.
         start_ns, stop_ns: only messages with start_ns <= log time < stop_ns.
+        exclude: log-time ranges [first, last] (ns) to leave out, e.g. those of damaged chunks.
 
     Raises:
         BagError: missing, truncated or corrupt bag, or unknown topic.
@@ -605,8 +690,9 @@ def iter_bag(path: str | Path, topics: Sequence[str] | None = None, *,
         if not conns:
             return
         try:
-            for conn, stamp, data in reader.messages(conns, start=start_ns, stop=stop_ns):
-                yield BagRecord(conn.topic, conn.msgtype, int(stamp), bytes(data))
+            for lo, hi in _windows(start_ns, stop_ns, exclude):
+                for conn, stamp, data in reader.messages(conns, start=lo, stop=hi):
+                    yield BagRecord(conn.topic, conn.msgtype, int(stamp), bytes(data))
         except BagError:
             raise
         except Exception as err:
@@ -614,10 +700,11 @@ def iter_bag(path: str | Path, topics: Sequence[str] | None = None, *,
 
 
 def iter_bag_messages(path: str | Path, topics: Sequence[str] | None = None, *,
-                      typestore: Typestore | None = None) -> Iterator[BagMessage]:
+                      typestore: Typestore | None = None,
+                      exclude: Sequence[tuple[int, int]] = ()) -> Iterator[BagMessage]:
     """Like :func:`iter_bag`, with each message deserialised to a ``rosbags`` object."""
     ts = typestore or jazzy_typestore()
-    for rec in iter_bag(path, topics):
+    for rec in iter_bag(path, topics, exclude=exclude):
         if rec.msgtype not in ts.types:
             raise BagError(f"message type {rec.msgtype} on {rec.topic} is not in the type store")
         try:

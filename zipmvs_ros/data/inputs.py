@@ -41,8 +41,10 @@ from zipmvs_ros.core.rectify import CameraModel, Roi, UndistorterCache
 from zipmvs_ros.data.bags import (
     INFO_TOPIC,
     BagInfo,
+    DamagePlan,
     image_from_msg,
     iter_bag_messages,
+    plan_damaged,
     read_bag_info,
     read_sequence_info,
     stamp_to_ns,
@@ -104,6 +106,7 @@ class SceneInput:
             pair.txt); None when the input has no view selection (bags).
         world_frame: frame id the poses are expressed in ("world" for MVSNet folders).
         depth_range_origin: where the depth range came from (for the summary).
+        damage: damaged chunks left out of a bag (``skip_damaged``; none otherwise).
     """
 
     path: Path
@@ -113,6 +116,7 @@ class SceneInput:
     pairs: list[list[tuple[int, float]]] | None = None
     world_frame: str = "world"
     depth_range_origin: str = ""
+    damage: DamagePlan = DamagePlan()
 
     @property
     def names(self) -> list[str]:
@@ -285,7 +289,7 @@ def _bag_depth_range(path: Path, topics: BagTopics) -> tuple[float, float] | Non
 def load_bag_input(path: str | Path, topics: BagTopics = BagTopics(), depth_min: float | None = None,
                    depth_max: float | None = None, stride: int = 1, max_frames: int | None = None,
                    pose_tolerance_ns: int = 200_000_000, with_depth: bool = True,
-                   range_estimator: RangeEstimator | None = None) -> SceneInput:
+                   range_estimator: RangeEstimator | None = None, skip_damaged: bool = False) -> SceneInput:
     """Load the posed images of a rosbag2 bag directory or bare .mcap file.
 
     Args:
@@ -299,12 +303,15 @@ def load_bag_input(path: str | Path, topics: BagTopics = BagTopics(), depth_min:
         with_depth: attach ground-truth depth from ``topics.depth_gt`` when the bag has it.
         range_estimator: finds the depth ranges from the frames when neither the options nor the
             bag give one (None: such a bag is refused).
+        skip_damaged: leave out chunks whose CRC does not match (warned, in ``damage``) instead
+            of refusing the bag.
 
     Returns:
         A :class:`SceneInput` with frames named ``00000000``, ``00000001``, ... in stamp order.
 
     Raises:
-        BagError: unreadable bag, missing or mistyped topics.
+        BagError: unreadable bag, missing or mistyped topics; DamagedBagError: a damaged chunk
+            (naming its byte and time range) unless ``skip_damaged``.
         InputError: no depth range, fewer than two usable frames, bad options.
     """
     p = Path(path)
@@ -314,6 +321,7 @@ def load_bag_input(path: str | Path, topics: BagTopics = BagTopics(), depth_min:
         raise InputError(f"max_frames must be >= 2, got {max_frames}")
     user_range = _check_range(depth_min, depth_max)
     info = read_bag_info(p)
+    damage = plan_damaged(p, skip_damaged)
     _check_topic(info, p, topics.image, IMAGE_TYPES, "--image-topic")
     _check_topic(info, p, topics.camera_info, (CAMERA_INFO_TYPE,), "--camera-info-topic")
     _check_topic(info, p, topics.pose, POSE_TYPES, "--pose-topic")
@@ -340,7 +348,7 @@ def load_bag_input(path: str | Path, topics: BagTopics = BagTopics(), depth_min:
     poses = PoseBuffer(max_len=10_000_000, reorder_window_ns=2**62)
     world_frames: set[str] = set()
     n_seen = 0
-    for m in iter_bag_messages(p, wanted):
+    for m in iter_bag_messages(p, wanted, exclude=damage.exclude):
         if m.topic == topics.image:
             if n_seen % stride == 0:
                 images.append((stamp_to_ns(m.msg.header.stamp), m.msg, m.msgtype))
@@ -400,13 +408,13 @@ def load_bag_input(path: str | Path, topics: BagTopics = BagTopics(), depth_min:
     kind = InputKind.BAG if (p / "metadata.yaml").is_file() or p.name == "metadata.yaml" else InputKind.MCAP
     ranges = [drange] * len(frames) if drange is not None else range_estimator(frames)  # type: ignore[misc]
     return SceneInput(path=p, kind=kind, frames=frames, depth_ranges=ranges, pairs=None,
-                      world_frame=world, depth_range_origin=origin)
+                      world_frame=world, depth_range_origin=origin, damage=damage)
 
 
 def load_input(path: str | Path, topics: BagTopics = BagTopics(), depth_min: float | None = None,
                depth_max: float | None = None, stride: int = 1, max_frames: int | None = None,
                pose_tolerance_ns: int = 200_000_000, with_depth: bool = True,
-               range_estimator: RangeEstimator | None = None) -> SceneInput:
+               range_estimator: RangeEstimator | None = None, skip_damaged: bool = False) -> SceneInput:
     """Detect the kind of ``path`` and load it (see :func:`load_bag_input`, :func:`load_mvsnet_input`)."""
     kind = detect_input_kind(path)
     if kind is InputKind.MVSNET:
@@ -418,7 +426,7 @@ def load_input(path: str | Path, topics: BagTopics = BagTopics(), depth_min: flo
             scene = subset(scene, keep)
         return scene
     return load_bag_input(path, topics, depth_min, depth_max, stride, max_frames, pose_tolerance_ns, with_depth,
-                          range_estimator)
+                          range_estimator, skip_damaged)
 
 
 def subset(scene: SceneInput, keep: list[int]) -> SceneInput:

@@ -57,6 +57,8 @@ class ReplayOptions:
         wait_subscribers: before playing, wait for this many subscriber nodes (0: don't wait).
         wait_timeout_s: give up waiting after this long (ReplayError).
         ack_timeout_s: at the end, wait this long at most for reliable subscribers' acks.
+        exclude: log-time ranges [first, last] (ns) not played, e.g. damaged chunks
+            (:func:`zipmvs_ros.data.bags.plan_damaged`).
     """
 
     rate: float = 1.0
@@ -69,6 +71,7 @@ class ReplayOptions:
     wait_subscribers: int = 0
     wait_timeout_s: float = 30.0
     ack_timeout_s: float = 5.0
+    exclude: tuple[tuple[int, int], ...] = ()
 
     def validate(self) -> None:
         """Raise ReplayError naming the first out-of-range option."""
@@ -257,7 +260,7 @@ class BagReplayer(Node):
         stop = None if self.options.duration_s is None else bag0 + int(self.options.duration_s * _NS) + 1
         wall0 = time.monotonic()
         count = 0
-        for rec in iter_bag(self.bag, list(self.publishers_by_topic), stop_ns=stop):
+        for rec in iter_bag(self.bag, list(self.publishers_by_topic), stop_ns=stop, exclude=self.options.exclude):
             self._wait_until(executor, rec.stamp_ns, wall0, bag0)
             self.publish_clock(rec.stamp_ns)
             self.publishers_by_topic[rec.topic].publish(rec.data)

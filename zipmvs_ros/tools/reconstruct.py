@@ -60,6 +60,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="zipmvs-reconstruct", description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("input", type=Path, help="rosbag2 bag directory, .mcap file or MVSNet folder")
+    p.add_argument("--skip-damaged", action="store_true",
+                   help="bag input: leave out chunks whose CRC does not match (warned, counted in the summary) "
+                        "instead of refusing the bag")
     p.add_argument("--out", type=Path, required=True, help="output directory")
     p.add_argument("--overwrite", action="store_true", help="replace an earlier result in --out")
 
@@ -214,7 +217,7 @@ def _run(args: argparse.Namespace) -> dict[str, Any]:
                        pose=args.pose_topic, depth_gt=args.depth_gt_topic)
     scene = load_input(args.input, topics, args.depth_min, args.depth_max, stride=args.stride,
                        max_frames=args.max_frames, pose_tolerance_ns=int(round(args.pose_tolerance * 1e9)),
-                       range_estimator=estimate_depth_ranges)
+                       range_estimator=estimate_depth_ranges, skip_damaged=args.skip_damaged)
     config = OfflineConfig(num_views=args.num_views, references=parse_view_ids(args.views, scene.names),
                            fusion=fusion, fusion_sources=args.fusion_sources, voxel=args.voxel,
                            memory=args.memory, normals=not args.no_normals, min_intensity=args.min_intensity)
@@ -252,7 +255,8 @@ def _run(args: argparse.Namespace) -> dict[str, Any]:
         extra = {
             "input": {"path": str(args.input), "kind": scene.kind.value, "frames": len(scene.frames),
                       "image_hw": list(scene.frames[0].hw), "depth_range_origin": scene.depth_range_origin,
-                      "world_frame": scene.world_frame},
+                      "world_frame": scene.world_frame, "damaged_chunks_skipped": scene.damage.chunks,
+                      "damaged_messages_skipped": scene.damage.messages},
             "weights": weights,
             "device": str(estimator.device),
             "torch_threads": torch.get_num_threads(),
@@ -271,8 +275,11 @@ def summary_line(summary: dict[str, Any]) -> str:
     hw = summary["views"][0]["inference_hw"] if summary["views"] else ["?", "?"]
     peak = summary.get("max_peak_mb")
     peak_text = f", peak {peak:.0f} MB" if peak is not None else ""
+    chunks = summary.get("input", {}).get("damaged_chunks_skipped", 0)
+    damage = (f"; skipped {chunks} damaged chunk(s), {summary['input']['damaged_messages_skipped']} message(s)"
+              if chunks else "")
     return (f"{summary['num_views']} views, {summary['total_points']} points, "
-            f"{summary['mean_runtime_s']:.2f} s per depth map at {hw[0]}x{hw[1]}{peak_text}")
+            f"{summary['mean_runtime_s']:.2f} s per depth map at {hw[0]}x{hw[1]}{peak_text}{damage}")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -11,10 +11,12 @@ nothing playable, or subscribers did not come in time, 2 on bad options. See
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 from pathlib import Path
 
 from zipmvs_ros.errors import ZipMVSError
+from zipmvs_ros.tools.cli_common import setup_logging
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -35,6 +37,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--wait-timeout", type=float, default=30.0, metavar="S",
                    help="how long --wait-subscribers waits before failing (default 30)")
     p.add_argument("--node-name", default="zipmvs_replay", help="name of the replay node")
+    p.add_argument("--skip-damaged", action="store_true",
+                   help="leave out chunks whose CRC does not match (warned, counted in the summary) instead of "
+                        "refusing the bag")
     return p
 
 
@@ -45,7 +50,7 @@ def main(argv: list[str] | None = None) -> int:
     from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
     from rclpy.utilities import remove_ros_args
 
-    from zipmvs_ros.data.bags import read_bag_info
+    from zipmvs_ros.data.bags import plan_damaged, read_bag_info
     from zipmvs_ros.ros.replay import BagReplayer, ReplayOptions
 
     full = ["zipmvs-replay", *(sys.argv[1:] if argv is None else argv)]
@@ -55,6 +60,7 @@ def main(argv: list[str] | None = None) -> int:
         topics=tuple(args.topics) if args.topics else None, clock=args.clock, clock_hz=args.clock_hz,
         duration_s=args.duration, wait_subscribers=args.wait_subscribers, wait_timeout_s=args.wait_timeout,
     )
+    setup_logging()
     try:
         options.validate()
     except ZipMVSError as err:
@@ -62,6 +68,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         info = read_bag_info(args.bag)  # fail on a bad bag before touching ROS
+        damage = plan_damaged(args.bag, args.skip_damaged)
     except ZipMVSError as err:
         print(f"zipmvs-replay: error: {err}", file=sys.stderr)
         return 1
@@ -70,13 +77,16 @@ def main(argv: list[str] | None = None) -> int:
     node = None
     status = 0
     try:
-        node = BagReplayer(args.bag, options, info=info, node_name=args.node_name)
+        node = BagReplayer(args.bag, dataclasses.replace(options, exclude=damage.exclude), info=info,
+                           node_name=args.node_name)
         executor = SingleThreadedExecutor()
         executor.add_node(node)
         node.wait_for_subscribers(executor)
         stats = node.play(executor)
+        skipped = (f"; skipped {damage.chunks} damaged chunk(s), {damage.messages} message(s) per pass"
+                   if damage.chunks else "")
         print(f"zipmvs-replay: published {stats.published} messages in {stats.passes} pass(es), "
-              f"{stats.wall_s:.2f} s")
+              f"{stats.wall_s:.2f} s{skipped}")
     except (KeyboardInterrupt, ExternalShutdownException, RCLError) as err:
         if isinstance(err, RCLError) and rclpy.ok():  # a real failure, not Ctrl-C shutting the context mid-call
             raise
