@@ -49,8 +49,13 @@ def test_planner_picks_largest_fitting_and_refuses_too_small_budget() -> None:
     bigger = candidate_sizes((480, 640))[candidate_sizes((480, 640)).index(hw) - 1]
     assert coef.predict_mb(bigger, 5) > 40.0
     assert MemoryPlanner(coef, None).plan((480, 640), 5) == (480, 640)
-    with pytest.raises(MemoryBudgetError, match="too small"):
+    with pytest.raises(MemoryBudgetError, match="too small") as err:
         MemoryPlanner(coef, max_memory_mb=4.5).plan((480, 640), 5)
+    # The numbers say why it is refused: what it needs, what the budget leaves, what would do (issue 21:
+    # max_memory_mb=1 once said "needs about 1 MB" and still refused).
+    need = coef.predict_mb(candidate_sizes((480, 640))[-1], 5)
+    assert f"needs about {need:.3g} MB > 4.05 MB" in str(err.value) and "10% headroom" in str(err.value)
+    assert f"at least {need / 0.9:.3g}" in str(err.value) and need > 4.05
     with pytest.raises(ConfigError):
         MemoryPlanner(coef, max_memory_mb=-1.0)
 

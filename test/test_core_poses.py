@@ -191,9 +191,10 @@ class TestPoseBuffer:
         buf = PoseBuffer()
         for i in range(1, 4):
             buf.add(i * 1_000, _pose_at(float(i), 0.0))
-        with caplog.at_level(logging.WARNING):
+        with caplog.at_level(logging.DEBUG):
             assert buf.add(500, _pose_at(9.0, 0.0)) is AddResult.RESET
-        assert "went back" in caplog.text
+        # Said at debug level only: the node reports resets itself, throttled (issue 21).
+        assert "went back" in caplog.text and all(r.levelno == logging.DEBUG for r in caplog.records)
         assert buf.resets == 1
         assert len(buf) == 1
         assert buf.interpolate(2_000, 10_000) is None

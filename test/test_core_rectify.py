@@ -60,6 +60,18 @@ class TestCameraModel:
         with pytest.raises(InputError, match="ROI"):
             _model(D_PLUMB, "plumb_bob", roi=roi)
 
+    @pytest.mark.parametrize("k1", [1e6, -1e6, 5.0])
+    def test_implausible_distortion_rejected(self, k1: float) -> None:
+        # k1 = 1e6 was accepted and gave depth errors of 12-226x (issue 21): almost no undistorted
+        # pixel samples the sensor.
+        with pytest.raises(InputError, match="outside the 640x480 sensor .* the calibration is implausible"):
+            _model(np.array([k1, 0.0, 0.0, 0.0, 0.0]), "plumb_bob")
+
+    @pytest.mark.parametrize("D, dist", [(D_PLUMB, "plumb_bob"), (D_RATIONAL, "rational_polynomial"),
+                                         (D_FISHEYE, "equidistant")])
+    def test_real_lenses_keep_the_image_on_the_sensor(self, D: np.ndarray, dist: str) -> None:
+        assert _model(D, dist).distortion_coverage() > 0.9
+
     def test_nan_distortion_rejected(self) -> None:
         with pytest.raises(InputError, match="NaN"):
             _model(np.array([np.nan, 0, 0, 0, 0]), "plumb_bob")

@@ -18,6 +18,7 @@ import pytest
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
+from nav_msgs.msg import Odometry
 from diagnostic_msgs.msg import DiagnosticStatus
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import QoSProfile, ReliabilityPolicy
@@ -303,3 +304,61 @@ def test_lying_sizes_cost_no_memory_and_depth_comes_back(faults_node: tuple[Faul
     values = probe.status()[2]
     assert float(values["max_rss_mb"]) <= max(peak0, 1.5 * rss0), (rss0, peak0, values["max_rss_mb"])
     assert float(values["rss_mb"]) - rss0 < 100.0, (rss0, values["rss_mb"])
+
+
+def test_a_second_pose_at_one_stamp_with_another_value_is_dropped(faults_node: tuple[FaultProbe, Path]) -> None:
+    probe, log_path = faults_node
+    assert probe.seconds_to_depth() < RECOVER_S
+    rejected, start = probe.counter("rejected_pose"), len(_log(log_path))
+    stamp = probe.publish()
+    probe.spin_until(lambda: False, 0.2)
+    moved = offset(probe.frames[probe.order[(probe.k - 1) % len(probe.order)]].world_T_cam, (0.5, 0.0, 0.0))
+    probe.pub_pose.publish(matrix_to_pose_stamped(moved, stamp, "world"))
+    assert probe.spin_until(lambda: probe.counter("rejected_pose") == rejected + 1, 3.0), probe.status()
+    assert (f"pose dropped: a second pose at stamp {stamp} ns differs from the first by 0.5 m and 0 deg; the "
+            "first is kept (two sources publishing on /fcam/pose?)") in _log(log_path, start)
+    assert probe.seconds_to_depth() < RECOVER_S
+
+
+def test_camera_info_with_implausible_distortion_is_rejected(faults_node: tuple[FaultProbe, Path]) -> None:
+    probe, log_path = faults_node
+    rejected, start = probe.counter("rejected_camera_info"), len(_log(log_path))
+    f = probe.frame()
+    bad = pinhole_camera_info(f.K, f.hw, probe.stamp_ns, f.frame_id)
+    bad.d = [1e6, 0.0, 0.0, 0.0, 0.0]
+    probe.publish(info=bad)
+    assert probe.spin_until(lambda: probe.counter("rejected_camera_info") > rejected, 3.0), probe.status()
+    assert "CameraInfo dropped: plumb_bob distortion D=[1000000.0, 0.0, 0.0, 0.0, 0.0] sends 100% of the " \
+           "undistorted image outside the 320x256 sensor" in _log(log_path, start)
+    assert probe.seconds_to_depth() < RECOVER_S
+
+
+def test_a_pose_topic_of_another_type_is_named_in_the_silence_reason(faults_node: tuple[FaultProbe, Path]) -> None:
+    probe, log_path = faults_node
+    start = len(_log(log_path))
+    ctx = rclpy.Context()  # another participant: one may not hold two types on one topic
+    rclpy.init(context=ctx)
+    source = rclpy.create_node("odometry_source", context=ctx)
+    odom = source.create_publisher(Odometry, "/fcam/pose", 10)
+    try:
+        def image_without_pose() -> None:  # the pose source publishes Odometry: nothing reaches the node
+            f = probe.frame()
+            probe.k += 1
+            probe.stamp_ns += STEP_NS
+            probe.pub_info.publish(pinhole_camera_info(f.K, f.hw, probe.stamp_ns, f.frame_id))
+            probe.pub_image.publish(rgb_to_image(f.image, "rgb8", probe.stamp_ns, f.frame_id))
+            odom.publish(Odometry())
+
+        needle = ("/fcam/pose has publishers of type nav_msgs/msg/Odometry, which the node does not read (it "
+                  "subscribes geometry_msgs/msg/PoseStamped; set pose_type to match)")
+        deadline = time.monotonic() + 10.0
+        while time.monotonic() < deadline and needle not in _log(log_path, start):
+            image_without_pose()
+            probe.spin_until(lambda: False, 0.1)
+        assert needle in _log(log_path, start), _log(log_path, start)[-3000:]
+        assert needle in probe.status()[2]["silence_reason"] or probe.spin_until(
+            lambda: needle in probe.status()[1], 2.0)
+    finally:
+        source.destroy_node()
+        rclpy.try_shutdown(context=ctx)
+    assert probe.seconds_to_depth() < RECOVER_S

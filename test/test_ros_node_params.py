@@ -14,7 +14,7 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 
 from zipmvs_ros.errors import ConfigError
-from zipmvs_ros.ros.params import (DYNAMIC, SPECS, config_from_values, declare_node_parameters, defaults,
+from zipmvs_ros.ros.params import (DYNAMIC, SPECS, check_overrides, config_from_values, declare_node_parameters, defaults,
                                    descriptor, validate_changes)
 
 REPO = Path(__file__).resolve().parents[1]
@@ -157,3 +157,28 @@ def test_node_refuses_bad_parameters_with_exit_status_2(ros_env: dict[str, str])
     assert proc.returncode == 2, proc.stderr
     assert "invalid parameters" in proc.stderr and "depth_min < depth_max" in proc.stderr
     assert "Traceback" not in proc.stderr
+
+
+def test_unknown_overrides_are_refused_with_the_closest_name() -> None:
+    check_overrides(["depth.max", "use_sim_time", "qos_overrides./image.subscription.depth"])
+    with pytest.raises(ConfigError, match=r"unknown zipmvs_node parameter\(s\) 'depth.mxa' \(did you mean "
+                                          r"'depth.max'\?\), 'zzz'; every name is in config/zipmvs.yaml"):
+        check_overrides(["depth.mxa", "zzz"])
+
+
+@pytest.mark.parametrize("extra, needle", [
+    (["-p", "depth.mxa:=50.0"], "unknown zipmvs_node parameter(s) 'depth.mxa' (did you mean 'depth.max'?)"),
+    (["-p", "model.device:=cuda"], "sees no CUDA device"),
+])
+def test_node_start_refusals_are_one_line(ros_env: dict[str, str], extra: list[str], needle: str) -> None:
+    if "model.device:=cuda" in extra:
+        import torch
+
+        if torch.cuda.is_available():
+            pytest.skip("this machine has CUDA: model.device:=cuda is valid here")
+    proc = subprocess.run(
+        [sys.executable, "-m", "zipmvs_ros.ros.node", "--ros-args", "--params-file",
+         str(REPO / "config" / "zipmvs.yaml"), *extra], cwd=REPO, env=ros_env, capture_output=True, text=True,
+        timeout=120)
+    assert proc.returncode == 2, proc.stderr
+    assert needle in proc.stderr and "Traceback" not in proc.stderr, proc.stderr

@@ -184,9 +184,9 @@ def test_each_silence_reason_is_logged_and_counted(silence_node: tuple[Probe, Pa
 
     line = _provoke(probe, log_path, lambda: probe.publish(frames[0], info=False), "no valid CameraInfo on /cam/info")
     assert silent in line and "image(s) dropped" in line
-    level, diag = probe.status()
-    assert level == int.from_bytes(DiagnosticStatus.WARN, "little") or probe.spin_until(
-        lambda: "no valid CameraInfo" in probe.status()[1].get("silence_reason", ""), 2.0)
+    assert probe.spin_until(lambda: "no valid CameraInfo" in probe.status()[1].get("silence_reason", ""), 2.0)
+    level, diag = probe.status()  # the reason stays on /diagnostics until depth flows again
+    assert level == int.from_bytes(DiagnosticStatus.WARN, "little")
     assert int(diag["dropped_no_camera_info"]) > 0 and int(diag["silent_windows"]) >= 1
 
     line = _provoke(probe, log_path, lambda: probe.publish(frames[0], pose=False), "had no pose within 0.5 s")

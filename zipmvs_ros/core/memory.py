@@ -153,8 +153,9 @@ class MemoryPlanner:
         smallest = sizes[-1]
         raise MemoryBudgetError(
             f"max_memory_mb={self.max_memory_mb:g} is too small: even {smallest[0]}x{smallest[1]} with "
-            f"{n_views} views needs about {self.predict_mb(smallest, n_views):.0f} MB "
-            f"(planner keeps {100 * (1 - self.headroom):.0f}% headroom); raise max_memory_mb or use fewer views"
+            f"{n_views} views needs about {self.predict_mb(smallest, n_views):.3g} MB > {budget:.3g} MB (the "
+            f"planner keeps {100 * (1 - self.headroom):.0f}% headroom); raise max_memory_mb to at least "
+            f"{self.predict_mb(smallest, n_views) / self.headroom:.3g} or use fewer views"
         )
 
 

@@ -167,10 +167,12 @@ class DepthEstimator:
         if self.inference_hw is not None:
             if self.planner.max_memory_mb is not None:
                 need = self.planner.predict_mb(self.inference_hw, n_views)
-                if need > self.planner.max_memory_mb * self.planner.headroom:
+                budget = self.planner.max_memory_mb * self.planner.headroom
+                if need > budget:
                     raise MemoryBudgetError(
-                        f"inference size {self.inference_hw} needs about {need:.0f} MB > max_memory_mb="
-                        f"{self.planner.max_memory_mb:g}; lower the size or raise the budget"
+                        f"inference size {self.inference_hw} needs about {need:.3g} MB > {budget:.3g} MB (max_memory_mb="
+                        f"{self.planner.max_memory_mb:g} less {100 * (1 - self.planner.headroom):.0f}% headroom); "
+                        f"lower the size or raise max_memory_mb to at least {need / self.planner.headroom:.3g}"
                     )
             return self.inference_hw  # type: ignore[return-value]
         return self.planner.plan(image_hw, n_views, self.max_dim)

@@ -219,8 +219,8 @@ class PoseBuffer:
     """Bounded, time-ordered history of ``(stamp_ns, world_T_body)`` samples.
 
     Stamps going backwards by more than ``reorder_window_ns`` (a looping bag, a restarted
-    driver, sim time reset) clear the history: the sample starts a new one, a warning is
-    logged, ``resets`` is incremented and :meth:`add` returns ``AddResult.RESET``. Smaller
+    driver, sim time reset) clear the history: the sample starts a new one, ``resets`` is
+    incremented (logged at debug level: the caller says it, throttled) and :meth:`add` returns ``AddResult.RESET``. Smaller
     backward steps are inserted in order. A stamp equal to a stored one replaces it.
     """
 
@@ -275,7 +275,7 @@ class PoseBuffer:
             self._poses[-1] = T
             return AddResult.REPLACED
         if self._stamps[-1] - stamp_ns > self._reorder_window_ns:
-            LOG.warning(
+            LOG.debug(  # the caller reports it, throttled (a looping bag does this every pass)
                 "pose stamps went back from %d ns to %d ns (looping bag or restarted source): "
                 "clearing %d buffered poses",
                 self._stamps[-1], stamp_ns, len(self._stamps),

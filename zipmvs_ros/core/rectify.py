@@ -38,6 +38,9 @@ EQUIDISTANT = "equidistant"
 # Accepted numbers of coefficients per model (OpenCV orders: k1 k2 p1 p2 [k3 [k4 k5 k6]];
 # fisheye: k1 k2 k3 k4).
 _COEFF_COUNTS = {PLUMB_BOB: (4, 5), RATIONAL_POLYNOMIAL: (8,), EQUIDISTANT: (4,)}
+#: Least share of the undistorted image whose source lies on the sensor (see
+#: :meth:`CameraModel.distortion_coverage`); k1 = 1e6 leaves about 1 % there.
+MIN_DISTORTION_COVERAGE = 0.5
 
 
 class UnsupportedDistortionError(InputError):
@@ -139,6 +142,31 @@ class CameraModel:
         h, w = self.image_hw
         if h <= 0 or w <= 0:
             raise InputError(f"binning {self.binning_x}x{self.binning_y} leaves an empty image")
+        if self.has_distortion:
+            inside = self.distortion_coverage()
+            if inside < MIN_DISTORTION_COVERAGE:
+                raise InputError(
+                    f"{self.distortion_model} distortion D={self.D.tolist()} sends {1 - inside:.0%} of the "
+                    f"undistorted image outside the {self.width}x{self.height} sensor (a real lens keeps at least "
+                    f"{MIN_DISTORTION_COVERAGE:.0%} inside): the calibration is implausible, check D")
+
+    def distortion_coverage(self, grid: int = 16) -> float:
+        """Share of a grid x grid lattice of undistorted sensor pixels whose distorted position
+        (where the undistortion samples them) falls on the sensor, in [0, 1]."""
+        u, v = np.meshgrid((np.arange(grid) + 0.5) * self.width / grid - 0.5,
+                           (np.arange(grid) + 0.5) * self.height / grid - 0.5)
+        fx, fy, cx, cy = self.K[0, 0], self.K[1, 1], self.K[0, 2], self.K[1, 2]
+        rays = np.stack([(u.ravel() - cx) / fx, (v.ravel() - cy) / fy, np.ones(u.size)], axis=1)
+        zero = np.zeros(3)
+        with np.errstate(all="ignore"):
+            if self.distortion_model == EQUIDISTANT:
+                pix, _ = cv2.fisheye.projectPoints(rays[None], zero, zero, self.K, self.D.reshape(4, 1))
+            else:
+                pix, _ = cv2.projectPoints(rays, zero, zero, self.K, self.D)
+        pix = pix.reshape(-1, 2)
+        ok = np.isfinite(pix).all(axis=1) & (pix[:, 0] >= -0.5) & (pix[:, 0] < self.width - 0.5) \
+            & (pix[:, 1] >= -0.5) & (pix[:, 1] < self.height - 0.5)
+        return float(np.mean(ok))
 
     @property
     def has_distortion(self) -> bool:

@@ -51,14 +51,14 @@ from std_srvs.srv import Trigger
 from zipmvs_ros.core.depth_range import DepthRangeEstimator, MapCheck
 from zipmvs_ros.core.image_codec import DecodeError, ImageTooLargeError, decode_rgb
 from zipmvs_ros.core.range_from_features import FeatureCache, FeatureRange
-from zipmvs_ros.errors import InputError, ZipMVSError
+from zipmvs_ros.errors import ConfigError, InputError, ZipMVSError
 from zipmvs_ros.core.frame import Frame
 from zipmvs_ros.core.frame_sync import FrameSync, ImageEvent
 from zipmvs_ros.core.fusion import DepthView, fuse_view
 from zipmvs_ros.core.heap import retain_freed_memory
 from zipmvs_ros.core.keyframes import KeyframeBuffer, Reason, view_score
 from zipmvs_ros.core.pose_jumps import PoseJumpDetector
-from zipmvs_ros.core.poses import AddResult, camera_pose
+from zipmvs_ros.core.poses import AddResult, camera_pose, rotation_angle_deg
 from zipmvs_ros.core.rectify import CameraModel, UndistorterCache
 from zipmvs_ros.core.stamp_guard import BackwardStampGuard, StampVerdict
 from zipmvs_ros.core.voxel_map import VoxelMap
@@ -174,6 +174,7 @@ class ZipMVSBase:
         self._worker: InferenceWorker[Job] | None = None
         self._silence = SilenceMonitor(cfg.silence_s)
         self._silence_reason = ""
+        self._silence_since = float("-inf")
         self._last_output_s = float("-inf")
         self._last_range: tuple[float, float, str] = (cfg.depth_range.depth_min, cfg.depth_range.depth_max,
                                                       "parameters")
@@ -190,6 +191,7 @@ class ZipMVSBase:
         self._generation += 1
         self._sync: FrameSync[ImageItem] = FrameSync(cfg.pose_tolerance_ns, cfg.max_pending, cfg.max_wait_s)
         self._jumps = PoseJumpDetector(cfg.max_speed_mps, cfg.max_angular_speed_dps)
+        self._last_pose: tuple[int, np.ndarray] | None = None  # (stamp, world_T_body) of the last pose taken
         self._image_stamps = BackwardStampGuard(cfg.reset_after)
         self._pose_stamps = BackwardStampGuard(cfg.reset_after)
         self._keyframes = KeyframeBuffer(cfg.keyframes_max_size, cfg.min_translation_ratio, cfg.min_rotation_deg,
@@ -225,6 +227,7 @@ class ZipMVSBase:
         n_waiting = len(self._sync)
         if clear_poses:
             self._sync.clear()
+            self._last_pose = None
         else:
             self._sync.drop_waiting()
         self._keyframes.clear()
@@ -359,12 +362,18 @@ class ZipMVSBase:
 
         from zipmvs_ros.core.pipeline import DepthEstimator
 
+        if cfg.device.startswith("cuda") and not torch.cuda.is_available():
+            raise ConfigError(f"parameter model.device is {cfg.device!r}, but this torch {torch.__version__} sees no "
+                              "CUDA device (CPU-only build, no GPU or no driver); use model.device:=cpu")
         if cfg.num_threads > 0:
             torch.set_num_threads(cfg.num_threads)
         measure = cfg.measure_memory or cfg.device.startswith("cuda")
-        est = DepthEstimator.from_weights(cfg.weights, device=cfg.device, dtype=cfg.dtype,
-                                          max_memory_mb=cfg.max_memory_mb, inference_hw=cfg.inference_hw,
-                                          max_dim=cfg.max_dim, measure_memory=measure)
+        try:
+            est = DepthEstimator.from_weights(cfg.weights, device=cfg.device, dtype=cfg.dtype,
+                                              max_memory_mb=cfg.max_memory_mb, inference_hw=cfg.inference_hw,
+                                              max_dim=cfg.max_dim, measure_memory=measure)
+        except RuntimeError as err:  # torch: an invalid device index, CUDA initialisation failures
+            raise ConfigError(f"cannot use model.device {cfg.device!r}: {err}") from err
         hw = est.plan(cfg.plan_image_hw, cfg.n_views)
         self.get_logger().info(
             f"ZipMVS on {cfg.device}/{cfg.dtype}, {cfg.n_views} views, max_memory_mb={cfg.max_memory_mb:g}: "
@@ -419,6 +428,11 @@ class ZipMVSBase:
             if verdict is StampVerdict.RESET:
                 self._time_reset(f"pose stamps went back to {stamp_ns} ns", clear_poses=True)
                 self._pose_stamps.check(stamp_ns)
+            last = self._last_pose
+            if last is not None and last[0] == stamp_ns:
+                self._second_pose(stamp_ns, last[1], world_T_body)
+                return
+            self._last_pose = (stamp_ns, world_T_body)
             jump = self._jumps.check(stamp_ns, world_T_body)
             if jump is not None:
                 self._on_pose_jump(stamp_ns, jump.describe())
@@ -436,6 +450,18 @@ class ZipMVSBase:
             self.get_logger().warning("pose message has an empty header.frame_id; points are published in "
                                       f"'{self._world_frame}'", throttle_duration_sec=self._throttle_s)
         self._release_ready()
+
+    def _second_pose(self, stamp_ns: int, first: np.ndarray, second: np.ndarray) -> None:
+        """A pose at the stamp of the previous one: the same again is ignored, another value dropped."""
+        moved = float(np.linalg.norm(second[:3, 3] - first[:3, 3]))
+        turned = rotation_angle_deg(first[:3, :3].T @ second[:3, :3])
+        if moved <= 1e-6 and turned <= 1e-4:
+            return
+        self._in.inc("rejected_pose")
+        self.get_logger().warning(
+            f"pose dropped: a second pose at stamp {stamp_ns} ns differs from the first by {moved:.4g} m and "
+            f"{turned:.3g} deg; the first is kept (two sources publishing on {self.resolve_topic_name('pose')}?)",
+            throttle_duration_sec=self._throttle_s)
 
     def _on_pose_jump(self, stamp_ns: int, what: str) -> None:
         """A pose discontinuity: restart keyframes and estimates from the new pose, say so once."""
@@ -727,7 +753,7 @@ class ZipMVSBase:
         now = time.monotonic()
         delta = self._silence.check(now, self._counts(), self._last_output_s)
         if delta is None:
-            if now - max(self._last_output_s, self._silence.window_start) < self.config.silence_s:
+            if self._last_output_s > self._silence_since:  # depth again: the reason no longer holds
                 self._silence_reason = ""
             return
         self._in.inc("silent_windows")
@@ -742,13 +768,31 @@ class ZipMVSBase:
             min_rotation_deg=self.config.min_rotation_deg, min_sources=self.config.min_sources,
             best_source_score=self._best_source_score, min_score=self.config.min_score,
             saturation=self._saturation, inference_median_s=self._inference_s.percentile(50),
-            worker_busy_s=0.0 if busy is None else now - busy)
+            worker_busy_s=0.0 if busy is None else now - busy, type_mismatches=tuple(self._type_mismatches()))
         self._silence_reason = "; ".join(silence_reasons(delta, facts))
+        self._silence_since = now
         self.get_logger().warning(
             f"no depth published for {self.config.silence_s:g} s while inputs arrive ({delta.get('images', 0)} "
             f"images, {delta.get('poses', 0)} poses, {delta.get('camera_infos', 0)} CameraInfo): "
             f"{self._silence_reason}")
         self._forget_gating_scene_depth(delta)
+
+    def _type_mismatches(self) -> list[str]:
+        """Input topics that have publishers of a type the node does not read (nothing arrives from those)."""
+        cfg = self.config
+        image_cls = CompressedImage if cfg.image_transport == "compressed" else Image
+        wanted = ((self.image_topic(), image_cls, "image.transport"),
+                  (self.resolve_topic_name("camera_info"), CameraInfo, ""),
+                  (self.resolve_topic_name("pose"), POSE_CLASSES[cfg.pose_type], "pose_type"))
+        out = []
+        for topic, cls, param in wanted:
+            expected = f"{cls.__module__.split('.')[0]}/msg/{cls.__name__}"
+            others = sorted({i.topic_type for i in self.get_publishers_info_by_topic(topic)} - {expected})
+            if others:
+                fix = f"; set {param} to match" if param else ""
+                out.append(f"{topic} has publishers of type {', '.join(others)}, which the node does not read "
+                           f"(it subscribes {expected}{fix})")
+        return out
 
     def _forget_gating_scene_depth(self, delta: dict[str, int]) -> None:
         """A whole silent window of posed frames and no keyframe, with a scene depth that was estimated:

@@ -36,6 +36,7 @@ class SilenceFacts:
         saturation: description of the last saturated map ("" if none).
         inference_median_s: median network time (NaN before any).
         worker_busy_s: how long the current inference has run (0 when idle).
+        type_mismatches: input topics with publishers of a type the node does not read (one line each).
     """
 
     image_topic: str
@@ -56,6 +57,7 @@ class SilenceFacts:
     saturation: str
     inference_median_s: float
     worker_busy_s: float
+    type_mismatches: tuple[str, ...] = ()
 
 
 def silence_reasons(delta: Mapping[str, int], facts: SilenceFacts) -> list[str]:
@@ -67,7 +69,7 @@ def silence_reasons(delta: Mapping[str, int], facts: SilenceFacts) -> list[str]:
     """
     d = {k: int(v) for k, v in delta.items()}
     get = d.get
-    out: list[str] = []
+    out: list[str] = list(facts.type_mismatches)
     if get("images", 0) == 0:
         out.append(f"no images on {facts.image_topic}")
     if get("dropped_no_camera_info", 0):

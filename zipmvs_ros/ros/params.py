@@ -10,6 +10,7 @@ can change while the node runs.
 """
 from __future__ import annotations
 
+import difflib
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -28,6 +29,8 @@ from zipmvs_ros.core.fusion import FusionConfig
 from zipmvs_ros.core.poses import extrinsic_from_params
 
 POSE_TYPES = ("PoseStamped", "PoseWithCovarianceStamped", "Odometry")
+#: Parameters every rclpy node may be given besides ours.
+ROS_PARAMETERS = frozenset({"use_sim_time", "start_type_description_service"})
 RELIABILITIES = ("best_effort", "reliable")
 
 
@@ -268,7 +271,7 @@ def config_from_values(values: Mapping[str, Any]) -> NodeConfig:
     Raises:
         ConfigError: unknown name, wrong type, out of range, or inconsistent values, with a reason.
     """
-    unknown = sorted(set(values) - set(SPEC_BY_NAME) - {"use_sim_time", "start_type_description_service"})
+    unknown = sorted(set(values) - set(SPEC_BY_NAME) - ROS_PARAMETERS)
     if unknown:
         raise ConfigError(f"unknown zipmvs_node parameters {unknown}; see config/zipmvs.yaml for the names")
     v = defaults()
@@ -376,8 +379,10 @@ def declare_node_parameters(node: Node) -> NodeConfig:
     """Declare every parameter on ``node`` (overrides from the params file / -p apply) and validate.
 
     Raises:
-        ConfigError: a value has the wrong type, is out of range or inconsistent (the message names it).
+        ConfigError: a value has the wrong type, is out of range or inconsistent, or an override
+            (``-p``, params file) names no parameter of the node (the message names it).
     """
+    check_overrides(getattr(node, "_parameter_overrides", None) or {})
     for spec in SPECS:
         try:
             node.declare_parameter(spec.name, spec.default, descriptor(spec))
@@ -388,6 +393,23 @@ def declare_node_parameters(node: Node) -> NodeConfig:
         except InvalidParameterValueException as err:
             raise ConfigError(f"parameter {spec.name} is out of range: {err}") from err
     return config_from_values(current_values(node))
+
+
+def check_overrides(names: Sequence[str] | Mapping[str, Any]) -> None:
+    """Refuse overrides that name no parameter (a typo would otherwise be ignored silently).
+
+    Raises:
+        ConfigError: naming each unknown name and the closest known one.
+    """
+    unknown = sorted(n for n in names if n not in SPEC_BY_NAME and n not in ROS_PARAMETERS
+                     and not n.startswith("qos_overrides."))
+    if not unknown:
+        return
+    hints = []
+    for name in unknown:
+        close = difflib.get_close_matches(name, list(SPEC_BY_NAME), n=1)
+        hints.append(f"{name!r}" + (f" (did you mean {close[0]!r}?)" if close else ""))
+    raise ConfigError(f"unknown zipmvs_node parameter(s) {', '.join(hints)}; every name is in config/zipmvs.yaml")
 
 
 def current_values(node: Node) -> dict[str, Any]:
