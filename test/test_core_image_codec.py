@@ -55,7 +55,7 @@ def _chunk(kind: bytes, body: bytes) -> bytes:
 
 
 def black_png(h: int, w: int) -> bytes:
-    """A valid black h x w RGB PNG, compressed 64 rows at a time (10000 x 10000: about 0.3 MB)."""
+    """A valid black h x w RGB PNG, compressed 64 rows at a time (10000 x 10000: about 1.3 MB)."""
     z = zlib.compressobj(1)
     row = b"\x00" * (1 + 3 * w)  # filter byte "none" + black pixels
     idat = [z.compress(row * min(64, h - r)) for r in range(0, h, 64)] + [z.flush()]

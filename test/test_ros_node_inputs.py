@@ -5,7 +5,7 @@ The bag is written from bags/space_flyaround's frames: images as jpeg on image_r
 poses as Odometry of ``world_T_body = world_T_cam @ inv(body_T_cam)`` for a camera looking along
 body +x and mounted 0.1 m ahead, 0.25 m up. With the same extrinsic as node parameters the points
 must come out where the bag's GT camera sees them: each point's z in the GT optical frame equals
-the depth of its pixel. One JPEG in the middle is garbage and one PNG (valid, black, 0.3 MB) declares
+the depth of its pixel. One JPEG in the middle is garbage and one PNG (valid, black, 1.3 MB) declares
 10000 x 10000 pixels: both are dropped with a warning and counted, the PNG before it is decoded.
 """
 from __future__ import annotations

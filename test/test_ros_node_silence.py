@@ -235,3 +235,10 @@ def test_each_silence_reason_is_logged_and_counted(silence_node: tuple[Probe, Pa
     line = _provoke(probe, log_path, burst, "is slower than keyframes arrive")
     assert "dropped so far" in line and "newest wins" in line
     assert probe.spin_until(lambda: probe.counter("dropped_newest_wins") > 0, 5.0)
+
+    # No reason outlives its cause: good frames at 10 Hz, and the reason is gone within 5 s.
+    deadline = time.monotonic() + 5.0
+    while time.monotonic() < deadline and probe.status()[1].get("silence_reason") != "none":
+        move_on()
+        probe.spin_until(lambda: False, 0.1)
+    assert probe.status()[1].get("silence_reason") == "none", probe.status()[1].get("silence_reason")
