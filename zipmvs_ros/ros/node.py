@@ -276,10 +276,12 @@ class ZipMVSBase:
 
     def _drop_out_of_order(self, what: str, stamp_ns: int, guard: BackwardStampGuard) -> None:
         self._in.inc("dropped_out_of_order")
-        self.get_logger().warning(
-            f"{what} dropped: stamp {stamp_ns} ns is older than the newest {guard.newest_ns} ns (out of order; "
-            f"{self.config.reset_after} older stamps in a row, going forward, restart the buffers)",
-            throttle_duration_sec=self._throttle_s)
+        text = (f"{what} dropped: stamp {stamp_ns} ns is older than the newest {guard.newest_ns} ns (out of order; "
+                f"{self.config.reset_after} older stamps in a row, going forward, restart the buffers)")
+        if what == "pose":  # two call sites: rclpy throttles per call site, and each kind has its own
+            self.get_logger().warning(text, throttle_duration_sec=self._throttle_s)
+        else:
+            self.get_logger().warning(text, throttle_duration_sec=self._throttle_s)
 
     def _configure(self) -> None:
         """Load the weights, check the memory plan, create the publishers."""
