@@ -148,8 +148,11 @@ class Probe:
 
     def publish_frame(self, *, stamp_ns: int | None = None, image: Image | None = None,
                       info: bool = True, pose: bool = True) -> int:
-        """Publish CameraInfo, pose and image of the next keyframe-worthy bag frame (every 3rd)."""
-        frame = self.frames[(3 * self.frame_index) % len(self.frames)]
+        """Publish CameraInfo, pose and image of the next keyframe-worthy bag frame (every 3rd, forward
+        then back: wrapping around would teleport the camera, which the node treats as a pose jump)."""
+        steps = (len(self.frames) - 1) // 3 + 1
+        k = self.frame_index % (2 * steps - 2)
+        frame = self.frames[3 * (k if k < steps else 2 * steps - 2 - k)]
         self.frame_index += 1
         stamp = self.next_stamp() if stamp_ns is None else stamp_ns
         if info:
