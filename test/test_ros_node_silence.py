@@ -211,8 +211,9 @@ def test_each_silence_reason_is_logged_and_counted(silence_node: tuple[Probe, Pa
     index = {"i": 0}
 
     def move_on() -> None:  # every 3rd bag frame: keyframes with sources, the whole scene lies beyond 60 m
-        index["i"] += 3
-        probe.publish(frames[index["i"] % len(frames)])
+        index["i"] += 3  # forward, then back: wrapping around would be a pose jump (a restart)
+        k = index["i"] % (2 * len(frames) - 2)
+        probe.publish(frames[k if k < len(frames) else 2 * len(frames) - 2 - k])
 
     # A range nearer than the whole scene is reported as saturation at the far bound, or, when the
     # network finds no match in the range at all and its confidence collapses (the shipped
