@@ -8,7 +8,6 @@ The damage is what the issue tried: 4000 random bytes written 3 MB into bags/gro
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import subprocess
 import sys
