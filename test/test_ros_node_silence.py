@@ -184,9 +184,9 @@ def test_each_silence_reason_is_logged_and_counted(silence_node: tuple[Probe, Pa
 
     line = _provoke(probe, log_path, lambda: probe.publish(frames[0], info=False), "no valid CameraInfo on /cam/info")
     assert silent in line and "image(s) dropped" in line
-    level, diag = probe.status()
-    assert level == int.from_bytes(DiagnosticStatus.WARN, "little") or probe.spin_until(
-        lambda: "no valid CameraInfo" in probe.status()[1].get("silence_reason", ""), 2.0)
+    assert probe.spin_until(lambda: "no valid CameraInfo" in probe.status()[1].get("silence_reason", ""), 2.0)
+    level, diag = probe.status()  # the reason stays on /diagnostics until depth flows again
+    assert level == int.from_bytes(DiagnosticStatus.WARN, "little")
     assert int(diag["dropped_no_camera_info"]) > 0 and int(diag["silent_windows"]) >= 1
 
     line = _provoke(probe, log_path, lambda: probe.publish(frames[0], pose=False), "had no pose within 0.5 s")
@@ -211,8 +211,9 @@ def test_each_silence_reason_is_logged_and_counted(silence_node: tuple[Probe, Pa
     index = {"i": 0}
 
     def move_on() -> None:  # every 3rd bag frame: keyframes with sources, the whole scene lies beyond 60 m
-        index["i"] += 3
-        probe.publish(frames[index["i"] % len(frames)])
+        index["i"] += 3  # forward, then back: wrapping around would be a pose jump (a restart)
+        k = index["i"] % (2 * len(frames) - 2)
+        probe.publish(frames[k if k < len(frames) else 2 * len(frames) - 2 - k])
 
     # A range nearer than the whole scene is reported as saturation at the far bound, or, when the
     # network finds no match in the range at all and its confidence collapses (the shipped
@@ -235,3 +236,10 @@ def test_each_silence_reason_is_logged_and_counted(silence_node: tuple[Probe, Pa
     line = _provoke(probe, log_path, burst, "is slower than keyframes arrive")
     assert "dropped so far" in line and "newest wins" in line
     assert probe.spin_until(lambda: probe.counter("dropped_newest_wins") > 0, 5.0)
+
+    # No reason outlives its cause: good frames at 10 Hz, and the reason is gone within 5 s.
+    deadline = time.monotonic() + 5.0
+    while time.monotonic() < deadline and probe.status()[1].get("silence_reason") != "none":
+        move_on()
+        probe.spin_until(lambda: False, 0.1)
+    assert probe.status()[1].get("silence_reason") == "none", probe.status()[1].get("silence_reason")
