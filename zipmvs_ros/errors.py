@@ -23,3 +23,7 @@ class MemoryBudgetError(ZipMVSError):
 
 class BagError(ZipMVSError):
     """A rosbag2 bag is missing, truncated, corrupt or lacks the needed topics."""
+
+
+class DistributedError(ZipMVSError):
+    """The Ray cluster cannot be used: Ray is not installed, unreachable, or lost every worker."""

@@ -264,11 +264,56 @@ def fusion_source_lists(refs: Sequence[int], ranked: Sequence[Sequence[int]], li
 # --------------------------------------------------------------------------------------------
 
 
-def _measure_mode(config: OfflineConfig, estimator: Estimator) -> str:
+def measure_mode(config: OfflineConfig, estimator: Estimator) -> str:
     if config.memory != "auto":
         return config.memory
     device = getattr(estimator, "device", None)
     return "all" if getattr(device, "type", "cpu") == "cuda" else "first"
+
+
+def view_sources(frames: Sequence[Frame], idx: int, ranked: Sequence[Sequence[int]], num_views: int) -> list[int]:
+    """The frame indices of the best ``num_views - 1`` sources of frame ``idx`` (warns when fewer exist)."""
+    sources = list(ranked[idx][: num_views - 1])
+    if len(sources) < num_views - 1:
+        LOG.warning("view %s: only %d source(s) available of the %d requested", frames[idx].name, len(sources),
+                    num_views - 1)
+    return sources
+
+
+def estimate_view(estimator: Estimator, idx: int, ref: Frame, source_frames: Sequence[Frame], sources: Sequence[int],
+                  depth_range: tuple[float, float], mode: str,
+                  measured: dict[tuple[tuple[int, int], int], float | None]) -> ViewEstimate:
+    """Run the network on one reference view (the step :func:`estimate_views` repeats; Ray workers call it too).
+
+    Args:
+        estimator: the depth estimator.
+        idx: frame index of the reference; ``ref`` its frame.
+        source_frames: the source frames, best first; ``sources`` their frame indices.
+        depth_range: (d_min, d_max) of the reference.
+        mode: peak-memory measurement, "all", "first" or "off" (see the module docstring).
+        measured: peak per (inference size, view count) measured so far by this estimator; updated.
+
+    Returns:
+        The view at the reference image's resolution: depth and confidence (H, W) float32.
+    """
+    key = (tuple(estimator.plan(ref.hw, 1 + len(sources))), 1 + len(sources))
+    measure = mode == "all" or (mode == "first" and key not in measured)
+    estimator.measure_memory = measure
+    try:
+        res = estimator.estimate(ref, list(source_frames), depth_range[0], depth_range[1])
+    finally:
+        estimator.measure_memory = False
+    if measure:
+        measured[key] = res.peak_mb
+    peak = res.peak_mb if measure else measured.get(key)
+    depth, conf, K = res.resized(ref.hw)
+    view = ViewEstimate(index=idx, name=ref.name, sources=list(sources),
+                        depth=np.ascontiguousarray(depth, dtype=np.float32),
+                        confidence=np.ascontiguousarray(conf, dtype=np.float32), K=K,
+                        inference_hw=(int(res.hw[0]), int(res.hw[1])), runtime_s=float(res.runtime_s),
+                        peak_mb=None if peak is None else float(peak), peak_measured=measure)
+    LOG.debug("view %s: %d sources, %dx%d, %.2f s", ref.name, len(sources), *view.inference_hw, view.runtime_s)
+    return view
 
 
 def estimate_views(estimator: Estimator, frames: Sequence[Frame], depth_ranges: Sequence[tuple[float, float]],
@@ -287,30 +332,13 @@ def estimate_views(estimator: Estimator, frames: Sequence[Frame], depth_ranges: 
     Returns:
         One :class:`ViewEstimate` per reference, in ``refs`` order.
     """
-    mode = _measure_mode(config, estimator)
+    mode = measure_mode(config, estimator)
     measured: dict[tuple[tuple[int, int], int], float | None] = {}
     out: list[ViewEstimate] = []
     for idx in refs:
-        ref = frames[idx]
-        sources = list(ranked[idx][: config.num_views - 1])
-        if len(sources) < config.num_views - 1:
-            LOG.warning("view %s: only %d source(s) available of the %d requested", ref.name, len(sources),
-                        config.num_views - 1)
-        key = (tuple(estimator.plan(ref.hw, 1 + len(sources))), 1 + len(sources))
-        measure = mode == "all" or (mode == "first" and key not in measured)
-        estimator.measure_memory = measure
-        d_min, d_max = depth_ranges[idx]
-        res = estimator.estimate(ref, [frames[j] for j in sources], d_min, d_max)
-        if measure:
-            measured[key] = res.peak_mb
-        peak = res.peak_mb if measure else measured.get(key)
-        depth, conf, K = res.resized(ref.hw)
-        view = ViewEstimate(index=idx, name=ref.name, sources=sources,
-                            depth=np.ascontiguousarray(depth, dtype=np.float32),
-                            confidence=np.ascontiguousarray(conf, dtype=np.float32), K=K,
-                            inference_hw=(int(res.hw[0]), int(res.hw[1])), runtime_s=float(res.runtime_s),
-                            peak_mb=None if peak is None else float(peak), peak_measured=measure)
-        LOG.debug("view %s: %d sources, %dx%d, %.2f s", ref.name, len(sources), *view.inference_hw, view.runtime_s)
+        sources = view_sources(frames, idx, ranked, config.num_views)
+        view = estimate_view(estimator, idx, frames[idx], [frames[j] for j in sources], sources, depth_ranges[idx],
+                             mode, measured)
         out.append(view)
         if on_view is not None:
             on_view(view)

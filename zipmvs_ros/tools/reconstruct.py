@@ -23,6 +23,7 @@ import logging
 import os
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -59,7 +60,8 @@ def build_parser() -> argparse.ArgumentParser:
     """Command-line interface of zipmvs-reconstruct."""
     p = argparse.ArgumentParser(prog="zipmvs-reconstruct", description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("input", type=Path, help="rosbag2 bag directory, .mcap file or MVSNet folder")
+    p.add_argument("input", type=Path, nargs="+",
+                   help="rosbag2 bag directory, .mcap file or MVSNet folder; several go to --out/<name> each")
     p.add_argument("--out", type=Path, required=True, help="output directory")
     p.add_argument("--overwrite", action="store_true", help="replace an earlier result in --out")
 
@@ -112,6 +114,23 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--pose-tolerance", type=_positive_float, default=0.2,
                    help="largest gap between pose samples that is interpolated (seconds)")
     g.add_argument("--no-result-bag", action="store_true", help="do not write result.mcap for bag input")
+
+    g = p.add_argument_group("distributed (Ray; pip install '.[distributed]')")
+    g.add_argument("--ray", nargs="?", const="local", default=None, metavar="auto|ADDRESS|local[:N]",
+                   help="compute depth maps on Ray actors: local[:N] starts Ray on this machine's loopback with "
+                        "N CPUs (default all), auto joins the cluster `ray start` runs here, ADDRESS (host:port) "
+                        "joins that cluster's head")
+    g.add_argument("--ray-workers", type=_positive_int, default=None,
+                   help="number of actors (default: as many as the cluster's CPUs / --ray-cpus allow)")
+    g.add_argument("--ray-cpus", type=_positive_float, default=1.0,
+                   help="CPUs each actor reserves; also its torch threads unless --threads is given")
+    g.add_argument("--ray-gpus", type=float, default=None,
+                   help="GPUs each actor reserves (default 1 with a cuda --device, else 0)")
+    g.add_argument("--ray-retries", type=int, default=3,
+                   help="times a view is tried again on another actor after its actor died")
+    g.add_argument("--resume", action="store_true",
+                   help="(with --ray) keep the views an interrupted run finished (<out>/.zipmvs-views) and "
+                        "compute only the rest; inputs already complete are skipped")
 
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
@@ -171,15 +190,126 @@ def _weights_info(path: Path | None) -> dict[str, Any]:
             "metadata": {k: v for k, v in meta.items() if isinstance(v, (str, int, float, bool))}}
 
 
-def _progress(total: int, disabled: bool) -> Any:
+def _progress(total: int, disabled: bool, initial: int = 0) -> Any:
     from tqdm import tqdm
 
-    return tqdm(total=total, unit="view", desc="depth maps", disable=disabled or not sys.stderr.isatty(),
-                file=sys.stderr, dynamic_ncols=True)
+    return tqdm(total=total, initial=initial, unit="view", desc="depth maps",
+                disable=disabled or not sys.stderr.isatty(), file=sys.stderr, dynamic_ncols=True)
 
 
-def run(args: argparse.Namespace) -> dict[str, Any]:
-    """Do the reconstruction described by parsed ``args``; return the summary written.
+def output_dirs(inputs: Sequence[Path], out: Path) -> list[Path]:
+    """Output folder of each input: ``out`` itself for one input, ``out/<input name>`` for several.
+
+    Raises:
+        InputError: two inputs would share an output folder (same name).
+    """
+    if len(inputs) == 1:
+        return [out]
+    names = [(p.stem if p.is_file() else p.name) or "input" for p in inputs]
+    seen: dict[str, Path] = {}
+    for name, path in zip(names, inputs):
+        if name in seen:
+            raise InputError(f"inputs {seen[name]} and {path} would both write to {out / name}; "
+                             "give each input a distinct name (rename or link one)")
+        seen[name] = path
+    return [out / name for name in names]
+
+
+@dataclass
+class PreparedInput:
+    """One loaded INPUT with its view selection.
+
+    Attributes:
+        path: the INPUT as given.
+        scene: its frames, depth ranges, pairs.
+        config: the reconstruction settings.
+        ranked: per frame, candidate sources best first.
+        refs: reference frame indices, input order.
+    """
+
+    path: Path
+    scene: Any  # zipmvs_ros.data.inputs.SceneInput
+    config: Any  # zipmvs_ros.offline.OfflineConfig
+    ranked: list[list[int]]
+    refs: list[int]
+
+
+def prepare_input(args: argparse.Namespace, path: Path) -> PreparedInput:
+    """Load ``path`` and select its reference views and their sources (no network)."""
+    from zipmvs_ros.core.fusion import FusionConfig
+    from zipmvs_ros.data.inputs import BagTopics, load_input
+    from zipmvs_ros.offline import OfflineConfig, estimate_depth_ranges, rank_sources, select_references
+
+    fusion = FusionConfig(conf_threshold=args.conf_threshold, geo_pixel=args.geo_pixel, geo_depth=args.geo_depth,
+                          min_consistent=args.min_consistent)
+    topics = BagTopics(image=_image_topic(path, args.image_topic), camera_info=args.camera_info_topic,
+                       pose=args.pose_topic, depth_gt=args.depth_gt_topic)
+    scene = load_input(path, topics, args.depth_min, args.depth_max, stride=args.stride,
+                       max_frames=args.max_frames, pose_tolerance_ns=int(round(args.pose_tolerance * 1e9)),
+                       range_estimator=estimate_depth_ranges)
+    config = OfflineConfig(num_views=args.num_views, references=parse_view_ids(args.views, scene.names),
+                           fusion=fusion, fusion_sources=args.fusion_sources, voxel=args.voxel,
+                           memory=args.memory, normals=not args.no_normals, min_intensity=args.min_intensity)
+    ranked = rank_sources(scene.frames, scene.depth_ranges, scene.pairs)
+    refs = select_references(scene.frames, config.references)
+    LOG.info("%s input %s: %d frames %dx%d, %d reference views, depth %.4g..%.4g (%s)", scene.kind.value,
+             path, len(scene.frames), *scene.frames[0].hw, len(refs), *scene.depth_ranges[0],
+             scene.depth_range_origin)
+    return PreparedInput(path=path, scene=scene, config=config, ranked=ranked, refs=refs)
+
+
+def write_result(out: Any, prep: PreparedInput, views: Sequence[Any], args: argparse.Namespace,
+                 extra: dict[str, Any], t_start: float) -> dict[str, Any]:
+    """Fuse ``views`` and write every output of one input into the open ResultDir ``out``, then commit it.
+
+    ``extra`` goes into summary.json after the input's description; ``wall_time_s`` counts from ``t_start``.
+    """
+    from zipmvs_ros.data.inputs import InputKind
+    from zipmvs_ros.data.result_bag import ResultView, write_result_mcap
+    from zipmvs_ros.offline import fuse_views, summary_dict, write_cloud, write_summary, write_view_files
+
+    scene = prep.scene
+    rec = fuse_views(scene.frames, views, prep.ranked, prep.config)
+    write_view_files(out, scene.frames, rec)
+    write_cloud(out, rec)
+    outputs = ["depth/", "confidence/", "mask/", "preview/", "fused.ply"]
+    if scene.kind in (InputKind.BAG, InputKind.MCAP) and not args.no_result_bag:
+        offsets = np.concatenate([[0], np.cumsum(rec.fusion.kept_counts)])
+        result_views = [ResultView(v.index, v.depth, v.confidence, v.K,
+                                   rec.fusion.xyz[offsets[k]:offsets[k + 1]],
+                                   rec.fusion.rgb[offsets[k]:offsets[k + 1]]) for k, v in enumerate(rec.views)]
+        write_result_mcap(out.path("result.mcap"), scene.frames, result_views, rec.xyz, rec.rgb,
+                          world_frame=scene.world_frame)
+        outputs.append("result.mcap")
+    described = {
+        "input": {"path": str(prep.path), "kind": scene.kind.value, "frames": len(scene.frames),
+                  "image_hw": list(scene.frames[0].hw), "depth_range_origin": scene.depth_range_origin,
+                  "world_frame": scene.world_frame},
+        **extra,
+        "wall_time_s": round(time.perf_counter() - t_start, 2),
+        "outputs": outputs + ["summary.json"],
+    }
+    summary = summary_dict(scene.frames, scene.depth_ranges, rec, prep.config, described)
+    write_summary(out, summary)
+    out.commit()
+    return summary
+
+
+def load_estimator(weights: Path | None, device: str, max_memory_mb: float | None,
+                   inference_hw: tuple[int, int] | None, max_dim: int | None) -> Any:
+    """A DepthEstimator (InputError for an unusable device); the arguments are the CLI's network options."""
+    from zipmvs_ros.core.pipeline import DepthEstimator
+
+    try:
+        return DepthEstimator.from_weights(weights, device=device, max_memory_mb=max_memory_mb,
+                                           inference_hw=inference_hw, max_dim=max_dim)
+    except RuntimeError as err:  # torch: unknown device string, CUDA init failures
+        raise InputError(f"cannot use device {device!r}: {err}") from err
+
+
+def run(args: argparse.Namespace, path: Path | None = None, out_dir: Path | None = None) -> dict[str, Any]:
+    """Reconstruct one input in this process (default: the first of ``args.input`` into ``args.out``);
+    return the summary written.
 
     ``--threads`` applies to this call only (torch's thread count is restored afterwards).
     """
@@ -189,81 +319,33 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     if args.threads is not None:
         torch.set_num_threads(args.threads)
     try:
-        return _run(args)
+        return _run(args, args.input[0] if path is None else path, args.out if out_dir is None else out_dir)
     finally:
         torch.set_num_threads(threads_before)
 
 
-def _run(args: argparse.Namespace) -> dict[str, Any]:
-    from zipmvs_ros.core.fusion import FusionConfig
-    from zipmvs_ros.offline import (OfflineConfig, ResultDir, estimate_depth_ranges, estimate_views, fuse_views,
-                                    rank_sources, select_references, summary_dict, write_cloud, write_summary,
-                                    write_view_files)
-    from zipmvs_ros.core.pipeline import DepthEstimator
-    from zipmvs_ros.data.inputs import BagTopics, InputKind, load_input
-    from zipmvs_ros.data.result_bag import ResultView, write_result_mcap
+def _run(args: argparse.Namespace, path: Path, out_dir: Path) -> dict[str, Any]:
+    from zipmvs_ros.offline import ResultDir, estimate_views
 
     import torch
 
     t_start = time.perf_counter()
     inference_hw = _inference_hw(args)
-    fusion = FusionConfig(conf_threshold=args.conf_threshold, geo_pixel=args.geo_pixel, geo_depth=args.geo_depth,
-                          min_consistent=args.min_consistent)
-    out = ResultDir(args.out, overwrite=args.overwrite)  # refuses an earlier result before any work
-    topics = BagTopics(image=_image_topic(args.input, args.image_topic), camera_info=args.camera_info_topic,
-                       pose=args.pose_topic, depth_gt=args.depth_gt_topic)
-    scene = load_input(args.input, topics, args.depth_min, args.depth_max, stride=args.stride,
-                       max_frames=args.max_frames, pose_tolerance_ns=int(round(args.pose_tolerance * 1e9)),
-                       range_estimator=estimate_depth_ranges)
-    config = OfflineConfig(num_views=args.num_views, references=parse_view_ids(args.views, scene.names),
-                           fusion=fusion, fusion_sources=args.fusion_sources, voxel=args.voxel,
-                           memory=args.memory, normals=not args.no_normals, min_intensity=args.min_intensity)
-    ranked = rank_sources(scene.frames, scene.depth_ranges, scene.pairs)
-    refs = select_references(scene.frames, config.references)
-    LOG.info("%s input %s: %d frames %dx%d, %d reference views, depth %.4g..%.4g (%s)", scene.kind.value,
-             args.input, len(scene.frames), *scene.frames[0].hw, len(refs), *scene.depth_ranges[0],
-             scene.depth_range_origin)
+    out = ResultDir(out_dir, overwrite=args.overwrite)  # refuses an earlier result before any work
+    prep = prepare_input(args, path)
     weights = _weights_info(args.weights)
-    try:
-        estimator = DepthEstimator.from_weights(args.weights, device=args.device, max_memory_mb=args.max_memory_mb,
-                                                inference_hw=inference_hw, max_dim=args.max_dim)
-    except RuntimeError as err:  # torch: unknown device string, CUDA init failures
-        raise InputError(f"cannot use device {args.device!r}: {err}") from err
+    estimator = load_estimator(args.weights, args.device, args.max_memory_mb, inference_hw, args.max_dim)
 
     with out:
-        bar = _progress(len(refs), args.no_progress)
+        bar = _progress(len(prep.refs), args.no_progress)
         try:
-            views = estimate_views(estimator, scene.frames, scene.depth_ranges, refs, ranked, config,
-                                   on_view=lambda v: bar.update(1))
+            views = estimate_views(estimator, prep.scene.frames, prep.scene.depth_ranges, prep.refs, prep.ranked,
+                                   prep.config, on_view=lambda v: bar.update(1))
         finally:
             bar.close()
-        rec = fuse_views(scene.frames, views, ranked, config)
-        write_view_files(out, scene.frames, rec)
-        write_cloud(out, rec)
-        outputs = ["depth/", "confidence/", "mask/", "preview/", "fused.ply"]
-        if scene.kind in (InputKind.BAG, InputKind.MCAP) and not args.no_result_bag:
-            offsets = np.concatenate([[0], np.cumsum(rec.fusion.kept_counts)])
-            result_views = [ResultView(v.index, v.depth, v.confidence, v.K,
-                                       rec.fusion.xyz[offsets[k]:offsets[k + 1]],
-                                       rec.fusion.rgb[offsets[k]:offsets[k + 1]]) for k, v in enumerate(rec.views)]
-            write_result_mcap(out.path("result.mcap"), scene.frames, result_views, rec.xyz, rec.rgb,
-                              world_frame=scene.world_frame)
-            outputs.append("result.mcap")
-        extra = {
-            "input": {"path": str(args.input), "kind": scene.kind.value, "frames": len(scene.frames),
-                      "image_hw": list(scene.frames[0].hw), "depth_range_origin": scene.depth_range_origin,
-                      "world_frame": scene.world_frame},
-            "weights": weights,
-            "device": str(estimator.device),
-            "torch_threads": torch.get_num_threads(),
-            "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY"),
-            "wall_time_s": round(time.perf_counter() - t_start, 2),
-            "outputs": outputs + ["summary.json"],
-        }
-        summary = summary_dict(scene.frames, scene.depth_ranges, rec, config, extra)
-        write_summary(out, summary)
-        out.commit()
-    return summary
+        extra = {"weights": weights, "device": str(estimator.device), "torch_threads": torch.get_num_threads(),
+                 "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY")}
+        return write_result(out, prep, views, args, extra, t_start)
 
 
 def summary_line(summary: dict[str, Any]) -> str:
@@ -275,9 +357,33 @@ def summary_line(summary: dict[str, Any]) -> str:
             f"{summary['mean_runtime_s']:.2f} s per depth map at {hw[0]}x{hw[1]}{peak_text}")
 
 
+def _run_inputs(args: argparse.Namespace) -> int:
+    """The single-process path: each input in turn; a failed input is reported and the next one runs."""
+    outs = output_dirs(args.input, args.out)
+    failed = 0
+    for path, out in zip(args.input, outs):
+        try:
+            summary = run(args, path, out)
+        except (ZipMVSError, OSError) as err:
+            LOG.error("%s", err)
+            LOG.error("no result was written to %s", out)
+            failed += 1
+            continue
+        print(f"wrote {out}: {summary_line(summary)}")
+    if failed and len(outs) > 1:
+        LOG.error("%d of %d inputs failed", failed, len(outs))
+    return 1 if failed else 0
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Entry point of zipmvs-reconstruct. Returns the exit status (0 ok, 1 error, 2 usage, 130 interrupt)."""
-    args = build_parser().parse_args(argv)
+    """Entry point of zipmvs-reconstruct. Returns the exit status (0 ok, 1 error or some input failed,
+    2 usage or Ray missing, 130 interrupt)."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.resume and args.ray is None:
+        parser.error("--resume needs --ray (the single-process run writes its result in one step)")
+    if args.ray_retries < 0:
+        parser.error(f"--ray-retries must be >= 0, got {args.ray_retries}")
     setup_logging(args.verbose)
     retain_freed_memory()  # forwards back to back reuse their freed pages (core/heap.py)
     # OpenMP threads that spin while waiting make a 2-thread forward 10-30x slower when another
@@ -285,17 +391,27 @@ def main(argv: list[str] | None = None) -> int:
     # waits cost next to nothing on an idle machine. Takes effect only before torch is loaded;
     # an OMP_WAIT_POLICY set by the user wins.
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    if args.ray is not None:
+        from zipmvs_ros.distributed.cluster import ray_available
+
+        if not ray_available():
+            LOG.error("--ray needs Ray, which is not installed: pip install '.[distributed]' (from the "
+                      "repository) or pip install 'ray>=2.40'")
+            return 2
     try:
-        summary = run(args)
+        if args.ray is None:
+            return _run_inputs(args)
+        from zipmvs_ros.distributed.job import run_job
+
+        return run_job(args).exit_code
     except KeyboardInterrupt:
-        LOG.error("interrupted; nothing was written to %s", args.out)
+        LOG.error("interrupted; nothing was written to %s%s", args.out,
+                  " (finished views are kept: rerun with --resume)" if args.ray is not None else "")
         return 130
     except (ZipMVSError, OSError) as err:
         LOG.error("%s", err)
         LOG.error("no result was written to %s", args.out)
         return 1
-    print(f"wrote {args.out}: {summary_line(summary)}")
-    return 0
 
 
 if __name__ == "__main__":
