@@ -24,7 +24,7 @@ $(STAMP): setup.py setup.cfg package.xml requirements/ros-wheels.txt
 	$(PY) -m pip install --upgrade --quiet pip
 	if [ -n "$(TORCH_SPEC)" ]; then $(PY) -m pip install --quiet "$(TORCH_SPEC)"; fi
 	$(PY) -m pip install --quiet -r requirements/ros-wheels.txt
-	$(PY) -m pip install --quiet -e ".[train,test,onnx]"
+	$(PY) -m pip install --quiet -e ".[train,test,onnx,distributed]"
 	touch $(STAMP)
 
 test: $(STAMP)

@@ -35,6 +35,9 @@ setup(
         "test": ["pytest>=7", "plyfile>=1.0", "mcap-ros2-support>=0.5"],
         # ONNX export (torch's exporter needs onnxscript) and the onnxruntime backend.
         "onnx": ["onnx>=1.17", "onnxscript>=0.5", "onnxruntime>=1.20"],
+        # zipmvs-reconstruct --ray: actors, object store and scheduling across machines (docs/reconstruction.md).
+        # Tested with ray 2.60.0; it pulls no torch.
+        "distributed": ["ray>=2.60,<3"],
     },
     zip_safe=True,
     maintainer="zipmvs_ros team",

@@ -18,7 +18,7 @@ from zipmvs_ros.errors import DistributedError
 LOG = logging.getLogger(__name__)
 
 LOOPBACK = "127.0.0.1"
-INSTALL_HINT = "pip install '.[distributed]' (from the repository) or pip install 'ray>=2.40'"
+INSTALL_HINT = "pip install '.[distributed]' (from the repository) or pip install 'ray>=2.60,<3'"
 
 
 def ray_available() -> bool:
@@ -99,8 +99,13 @@ def connect(spec: RaySpec, verbose: bool = False) -> ModuleType:
     try:
         ray.init(**kwargs)
     except (ConnectionError, RuntimeError, ValueError) as err:
-        where = "a local Ray instance" if spec.local else f"the Ray cluster at {spec.address}"
-        raise DistributedError(f"cannot start or reach {where}: {err}") from err
+        if spec.local:
+            raise DistributedError(f"cannot start a local Ray instance: {err}") from err
+        hint = ""
+        if os.environ.get("RAY_AUTH_MODE") is None:
+            hint = ("; if the cluster uses token authentication (the default of `ray start`), set RAY_AUTH_MODE=token "
+                    "and give its token (~/.ray/auth_token, RAY_AUTH_TOKEN_PATH or RAY_AUTH_TOKEN)")
+        raise DistributedError(f"cannot reach the Ray cluster at {spec.address}: {err}{hint}") from err
     LOG.info("Ray %s: %s", "started on 127.0.0.1" if spec.local else f"joined {spec.address}",
              {k: v for k, v in ray.cluster_resources().items() if k in ("CPU", "GPU")})
     return ray

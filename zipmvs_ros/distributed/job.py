@@ -283,6 +283,7 @@ def _run_summary(args: argparse.Namespace, jobs: list[InputJob], total: int, res
         "fusion_s": round(fusion_s, 3),
         "driver_overhead_s_per_view": round(overhead_s / computed, 4) if computed else None,
         "wall_time_s": round(wall_s, 2),
-        "views_per_s": round(computed / wall_s, 4) if computed and wall_s > 0 else None,
+        "compute_wall_s": None if stats is None else round(stats.run_s, 3),
+        "views_per_s": round(computed / stats.run_s, 4) if computed and stats is not None and stats.run_s > 0 else None,
         "per_worker": workers,
     }

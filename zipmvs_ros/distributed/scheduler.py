@@ -32,6 +32,7 @@ class WorkerSlot:
         handle: the Ray actor handle.
         in_flight: calls submitted and not yet answered.
         alive: False once a call reported it dead.
+        ready: True once its network is loaded (a replacement gets views only then).
         views: results it returned.
         info: :meth:`DepthWorker.info` (host, pid, ...) once known.
     """
@@ -40,6 +41,7 @@ class WorkerSlot:
     handle: Any
     in_flight: int = 0
     alive: bool = True
+    ready: bool = False
     views: int = 0
     info: dict[str, Any] = field(default_factory=dict)
 
@@ -55,6 +57,7 @@ class SchedulerStats:
         driver_s: driver time outside waiting for results (submitting, receiving, callbacks).
         wait_s: driver time blocked waiting for results.
         startup_s: time until the first actors answered (network loaded).
+        run_s: wall time of :meth:`Scheduler.run` (first view submitted to last result).
     """
 
     retries: int = 0
@@ -63,6 +66,7 @@ class SchedulerStats:
     driver_s: float = 0.0
     wait_s: float = 0.0
     startup_s: float = 0.0
+    run_s: float = 0.0
 
 
 class Scheduler:
@@ -89,7 +93,8 @@ class Scheduler:
         except ray.exceptions.RayError as err:
             raise DistributedError(f"the Ray workers cannot start: {err}") from err
         for slot, info in zip(self.slots, infos):
-            slot.info = info
+            slot.info, slot.ready = info, True
+        self._probes: dict[Any, WorkerSlot] = {}  # replacements still loading the network
         self.stats.startup_s = time.perf_counter() - t0
         LOG.info("%d Ray workers ready in %.1f s", workers, self.stats.startup_s)
 
@@ -102,6 +107,7 @@ class Scheduler:
         if self._replacements > 0:
             self._replacements -= 1
             self.slots.append(self._start(len(self.slots)))
+            self._probes[self.slots[-1].handle.info.remote()] = self.slots[-1]
             LOG.warning("Ray worker %d died; its views go to the others, worker %d replaces it", slot.id,
                         self.slots[-1].id)
         else:
@@ -128,24 +134,27 @@ class Scheduler:
         queue: deque[ViewTask] = deque(tasks)
         pending: dict[Any, tuple[ViewTask, WorkerSlot]] = {}
         lost: dict[ViewTask, int] = {}
-        t_mark = time.perf_counter()
+        t_mark = t_begin = time.perf_counter()
         while queue or pending:
-            for slot in [s for s in self.slots if s.alive]:
+            for slot in [s for s in self.slots if s.alive and s.ready]:
                 while queue and slot.in_flight < self.per_worker:
                     task = queue.popleft()
                     if not wanted(task):
                         continue
                     pending[slot.handle.estimate.remote(task, *frames(task))] = (task, slot)
                     slot.in_flight += 1
-            if not pending:
-                if queue and not any(s.alive for s in self.slots):
+            if not pending and not (queue and self._probes):
+                if queue:
                     raise DistributedError(f"every Ray worker died; {len(queue)} view(s) were not computed")
                 continue
             t_wait = time.perf_counter()
             self.stats.driver_s += t_wait - t_mark
-            done, _ = ray.wait(list(pending), num_returns=1)
+            done, _ = ray.wait([*pending, *self._probes], num_returns=1)
             t_mark = time.perf_counter()
             self.stats.wait_s += t_mark - t_wait
+            if done[0] in self._probes:
+                self._probe_done(done[0])
+                continue
             task, slot = pending.pop(done[0])
             slot.in_flight -= 1
             try:
@@ -170,6 +179,19 @@ class Scheduler:
             if wanted(task):
                 on_result(task, view, slot)
         self.stats.driver_s += time.perf_counter() - t_mark
+        self.stats.run_s += time.perf_counter() - t_begin
+
+    def _probe_done(self, ref: Any) -> None:
+        """A replacement answered its first call: ready for views, or dead."""
+        slot = self._probes.pop(ref)
+        try:
+            slot.info = self.ray.get(ref)
+        except self.ray.exceptions.RayError as err:
+            LOG.warning("replacement Ray worker %d cannot start: %s", slot.id, err)
+            self._replace(slot)
+            return
+        slot.ready = True
+        LOG.info("Ray worker %d ready", slot.id)
 
     def collect_info(self) -> list[dict[str, Any]]:
         """Per actor: id, alive, views returned, and its own figures (host, pid, busy seconds) where alive."""
@@ -177,11 +199,11 @@ class Scheduler:
         out = []
         for slot in self.slots:
             entry: dict[str, Any] = {"id": slot.id, **slot.info}
-            if slot.alive:
+            if slot.alive and slot.ready:
                 try:
                     entry.update(ray.get(slot.handle.info.remote(), timeout=30))
                 except ray.exceptions.RayError:
                     slot.alive = False
-            entry.update(alive=slot.alive, views=slot.views)  # results the driver received
+            entry.update(alive=slot.alive, ready=slot.ready, views=slot.views)  # views: results received
             out.append(entry)
         return out

@@ -197,6 +197,14 @@ def _progress(total: int, disabled: bool, initial: int = 0) -> Any:
                 disable=disabled or not sys.stderr.isatty(), file=sys.stderr, dynamic_ncols=True)
 
 
+def _input_name(path: Path) -> str:
+    """``bags/run1`` -> run1, ``x/run2.mcap`` -> run2, ``bags/run3/metadata.yaml`` -> run3."""
+    path = Path(os.path.abspath(path))
+    if path.name == "metadata.yaml":
+        path = path.parent
+    return path.stem if path.suffix == ".mcap" else path.name
+
+
 def output_dirs(inputs: Sequence[Path], out: Path) -> list[Path]:
     """Output folder of each input: ``out`` itself for one input, ``out/<input name>`` for several.
 
@@ -205,7 +213,7 @@ def output_dirs(inputs: Sequence[Path], out: Path) -> list[Path]:
     """
     if len(inputs) == 1:
         return [out]
-    names = [(p.stem if p.is_file() else p.name) or "input" for p in inputs]
+    names = [_input_name(p) for p in inputs]
     seen: dict[str, Path] = {}
     for name, path in zip(names, inputs):
         if name in seen:
@@ -392,11 +400,10 @@ def main(argv: list[str] | None = None) -> int:
     # an OMP_WAIT_POLICY set by the user wins.
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     if args.ray is not None:
-        from zipmvs_ros.distributed.cluster import ray_available
+        from zipmvs_ros.distributed.cluster import INSTALL_HINT, ray_available
 
         if not ray_available():
-            LOG.error("--ray needs Ray, which is not installed: pip install '.[distributed]' (from the "
-                      "repository) or pip install 'ray>=2.40'")
+            LOG.error("--ray needs Ray, which is not installed: %s", INSTALL_HINT)
             return 2
     try:
         if args.ray is None:
