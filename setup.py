@@ -50,6 +50,7 @@ setup(
             "zipmvs-bench = zipmvs_ros.tools.bench:main",
             "zipmvs-export = zipmvs_ros.tools.export:main",
             "zipmvs-bench-node = zipmvs_ros.tools.bench_node:main",
+            "zipmvs-bench-ray = zipmvs_ros.tools.bench_ray:main",
             "zipmvs-bench-train = zipmvs_ros.tools.bench_train:main",
             "zipmvs-train = zipmvs_ros.tools.train:main",
             "zipmvs-gpu-suite = zipmvs_ros.tools.gpu_suite:main",
