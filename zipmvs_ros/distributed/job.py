@@ -4,7 +4,8 @@ The driver loads every input (a bad one is reported and skipped before any netwo
 the actor pool (:mod:`.scheduler`), puts each frame into Ray's object store once, and schedules
 all reference views of all inputs with their sources. Each finished view is written at once as
 an atomic per-view file (:mod:`.view_store`); when an input's last view arrives the driver fuses
-its depth maps and writes the same outputs as the single-process run through the same code
+its depth maps (in a thread beside the scheduling loop, so the actors keep working) and writes the
+same outputs as the single-process run through the same code
 (:func:`zipmvs_ros.tools.reconstruct.write_result`). ``<out>/run_summary.json`` describes the run:
 inputs and their status, views, failures, retries, wall time, per-worker throughput, driver time.
 """
@@ -16,6 +17,7 @@ import json
 import logging
 import os
 import time
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import ModuleType
@@ -205,9 +207,14 @@ def run_job(args: argparse.Namespace, on_result: ResultHook | None = None) -> Jo
     worker_info: list[dict[str, Any]] = []
     stats = None
     n_workers = 0
+    fusion_wait_s = 0.0
     if any(job.status == "running" for job in jobs):
         ray = connect(spec, args.verbose)
         bar = None
+        # Fusion runs beside the scheduling loop, so the actors keep getting views meanwhile.
+        fusing = ThreadPoolExecutor(max_workers=1, thread_name_prefix="zipmvs-fusion")
+        fusions: list[Future] = []
+        finished = False
         try:
             n_workers = _worker_count(ray, args, gpus)
             scheduler = Scheduler(ray, settings, n_workers, args.ray_cpus, gpus, retries=args.ray_retries)
@@ -218,7 +225,7 @@ def run_job(args: argparse.Namespace, on_result: ResultHook | None = None) -> Jo
                                      "gpus_per_worker": gpus}}
             for job in jobs:  # every view kept from an earlier run
                 if job.status == "running" and len(job.views) == job.total:
-                    _finish(job, args, extra)
+                    fusions.append(fusing.submit(_finish, job, args, extra))
             refs: dict[int, list[Any]] = {}
             for job in jobs:
                 if job.status == "running":
@@ -237,8 +244,8 @@ def run_job(args: argparse.Namespace, on_result: ResultHook | None = None) -> Jo
                 if on_result is not None:
                     on_result(task, view, slot)
                 if len(job.views) == job.total:
-                    _finish(job, args, extra)
                     refs.pop(job.position, None)
+                    fusions.append(fusing.submit(_finish, job, args, extra))
 
             def failed(task: ViewTask, err: BaseException) -> None:
                 jobs[task.job].fail(f"view {task.name}: {err}")
@@ -247,11 +254,18 @@ def run_job(args: argparse.Namespace, on_result: ResultHook | None = None) -> Jo
             scheduler.run(tasks, frames=lambda t: [refs[t.job][t.index]] + [refs[t.job][j] for j in t.sources],
                           on_result=stored, on_failure=failed, wanted=lambda t: jobs[t.job].status == "running")
             worker_info = scheduler.collect_info()
+            finished = True
         finally:
             if bar is not None:
                 bar.close()
             ray.shutdown()
-    summary = _run_summary(args, jobs, total, resumed, stats, worker_info, n_workers, time.perf_counter() - t_start)
+            t_wait = time.perf_counter()
+            fusing.shutdown(wait=True, cancel_futures=not finished)  # a fusion under way completes
+            fusion_wait_s = time.perf_counter() - t_wait
+        for future in fusions:
+            future.result()  # re-raises what is not an input's own failure (those are in job.error)
+    summary = _run_summary(args, jobs, total, resumed, stats, worker_info, n_workers, time.perf_counter() - t_start,
+                           fusion_wait_s)
     args.out.mkdir(parents=True, exist_ok=True)
     atomic_write_bytes(args.out / RUN_SUMMARY, (json.dumps(summary, indent=1) + "\n").encode())
     bad = [job for job in jobs if job.status not in ("done", "complete")]
@@ -261,14 +275,14 @@ def run_job(args: argparse.Namespace, on_result: ResultHook | None = None) -> Jo
 
 
 def _run_summary(args: argparse.Namespace, jobs: list[InputJob], total: int, resumed: int, stats: Any,
-                 workers: list[dict[str, Any]], n_workers: int, wall_s: float) -> dict[str, Any]:
+                 workers: list[dict[str, Any]], n_workers: int, wall_s: float,
+                 fusion_wait_s: float) -> dict[str, Any]:
     computed = sum(w.get("views", 0) for w in workers)
     for w in workers:
         busy = w.get("busy_s")
         w["views_per_busy_s"] = round(w["views"] / busy, 4) if busy else None
     driver_s = 0.0 if stats is None else stats.driver_s
     fusion_s = sum(j.fusion_s for j in jobs)
-    overhead_s = max(0.0, driver_s - fusion_s)
     return {
         "ray": args.ray, "workers": n_workers, "cpus_per_worker": args.ray_cpus,
         "inputs": [{"path": str(j.path), "out": str(j.out), "status": j.status, "views": j.total,
@@ -280,8 +294,9 @@ def _run_summary(args: argparse.Namespace, jobs: list[InputJob], total: int, res
         "lost_workers": 0 if stats is None else stats.lost_workers,
         "worker_startup_s": None if stats is None else round(stats.startup_s, 2),
         "driver_s": round(driver_s, 3),
+        "driver_overhead_s_per_view": round(driver_s / computed, 4) if computed else None,
         "fusion_s": round(fusion_s, 3),
-        "driver_overhead_s_per_view": round(overhead_s / computed, 4) if computed else None,
+        "fusion_wait_s": round(fusion_wait_s, 3),
         "wall_time_s": round(wall_s, 2),
         "compute_wall_s": None if stats is None else round(stats.run_s, 3),
         "views_per_s": round(computed / stats.run_s, 4) if computed and stats is not None and stats.run_s > 0 else None,

@@ -68,6 +68,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     if args.max_frames:
         common += ["--max-frames", str(args.max_frames)]
     results: list[dict[str, Any]] = []
+    load_before = list(os.getloadavg())
     with tempfile.TemporaryDirectory(prefix="zipmvs-bench-ray-") as tmp:
         out = Path(tmp) / "single"
         wall = _reconstruct([*common, "--out", str(out), "--threads", str(args.threads)])
@@ -92,7 +93,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 "process_wall_s": round(wall, 2), "compute_wall_s": run_summary["compute_wall_s"],
                 "views_per_s": run_summary["views_per_s"], "mean_forward_s": round(network / views, 4),
                 "driver_overhead_s_per_view": run_summary["driver_overhead_s_per_view"],
-                "fusion_s": run_summary["fusion_s"], "worker_startup_s": run_summary["worker_startup_s"],
+                "fusion_s": run_summary["fusion_s"], "fusion_wait_s": run_summary["fusion_wait_s"],
+                "worker_startup_s": run_summary["worker_startup_s"],
                 "per_worker_views": [w["views"] for w in run_summary["per_worker"]],
             })
         moved = _view_bytes(summaries[0], args.num_views)
@@ -103,7 +105,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             r["driver_overhead_vs_forward"] = round(r["driver_overhead_s_per_view"] / r["mean_forward_s"], 4)
     return {"inputs": [str(p) for p in args.inputs], "inference_hw": [args.height, args.width],
             "num_views": args.num_views, "bytes_per_view": moved, "cpu_count": os.cpu_count(),
-            "load_average_before": list(os.getloadavg()), "results": results}
+            "load_average_before": load_before, "results": results}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -412,8 +412,13 @@ def main(argv: list[str] | None = None) -> int:
 
         return run_job(args).exit_code
     except KeyboardInterrupt:
-        LOG.error("interrupted; nothing was written to %s%s", args.out,
-                  " (finished views are kept: rerun with --resume)" if args.ray is not None else "")
+        if args.ray is None and len(args.input) == 1:
+            LOG.error("interrupted; nothing was written to %s", args.out)
+        elif args.ray is None:
+            LOG.error("interrupted; inputs not finished have no result in %s", args.out)
+        else:
+            LOG.error("interrupted; inputs not finished have no result in %s, their finished views are kept: "
+                      "rerun with --resume", args.out)
         return 130
     except (ZipMVSError, OSError) as err:
         LOG.error("%s", err)
