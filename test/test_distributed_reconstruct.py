@@ -292,7 +292,7 @@ def test_killed_worker_loses_nothing(cluster: Cluster, reference: Path, tmp_path
     _no_leftovers(out)
 
 
-def test_interrupted_run_resumes(cluster: Cluster, reference: Path, tmp_path: Path) -> None:
+def test_interrupted_run_resumes_and_fuses_on_the_cluster(cluster: Cluster, reference: Path, tmp_path: Path) -> None:
     out, log = tmp_path / "ray", tmp_path / "log.json"
     args = [*map(str, BAGS), "--out", str(out), *FAST, "--ray", ADDRESS, "--ray-workers", "2"]
     proc = cluster.run([str(REPO / "test" / "ray_driver.py"), "interrupt:5", str(log), "--", *args])
@@ -305,12 +305,15 @@ def test_interrupted_run_resumes(cluster: Cluster, reference: Path, tmp_path: Pa
     again = cluster.run(["-m", "zipmvs_ros.tools.reconstruct", *args])
     assert again.returncode == 1 and "--resume" in again.stderr
     assert sorted(p.relative_to(out) for p in out.glob(f"*/{VIEW_DIR}/*.npz")) == kept
-    resumed = cluster.run(["-m", "zipmvs_ros.tools.reconstruct", *args, "--resume"])
+    # The resumed run fuses on the cluster: a Ray task per input (the output folder is local here).
+    resumed = cluster.run(["-m", "zipmvs_ros.tools.reconstruct", *args, "--resume", "--ray-fusion", "cluster"])
     assert resumed.returncode == 0, resumed.stderr[-4000:]
     run = json.loads((out / "run_summary.json").read_text())
     assert run["views_resumed"] == 5 and run["views_computed"] == 2 * VIEWS_PER_BAG - 5
+    assert run["fusion"] == "cluster"
     for name in NAMES:
         _assert_same_result(reference / name, out / name)
+        assert json.loads((out / name / "summary.json").read_text())["distributed"]["fusion"] == "cluster"
     _no_leftovers(out)
 
 

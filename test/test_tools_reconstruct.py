@@ -195,6 +195,17 @@ def test_existing_result_is_kept_without_overwrite(scene: dict, tmp_path: Path,
     assert json.loads((out / "summary.json").read_text()) == {"old": True}
 
 
+def test_several_inputs_one_folder_each_and_a_bad_one_skipped(scene: dict, tmp_path: Path,
+                                                              caplog: pytest.LogCaptureFixture) -> None:
+    out = tmp_path / "out"
+    missing = tmp_path / "missing"
+    assert reconstruct.main([str(scene["mvs"]), str(missing), str(scene["bag"]), "--out", str(out), *FAST]) == 1
+    assert f"input {missing} does not exist" in caplog.text and "1 of 3 inputs failed" in caplog.text
+    for name in ("mvs", "bag"):
+        _check_common(out / name, scene["frames"], scene["range"])
+    assert not (out / "missing").exists()
+
+
 def test_console_entry_usage_and_error(tmp_path: Path) -> None:
     cmd = [sys.executable, "-m", "zipmvs_ros.tools.reconstruct"]
     usage = subprocess.run([*cmd, "x", "--out", str(tmp_path / "o"), "--num-views", "two"], capture_output=True,

@@ -134,6 +134,16 @@ def _tasks(job: InputJob, num_views: int) -> list[ViewTask]:
     return out
 
 
+class _FusionTask:
+    """:func:`.worker.fuse_and_write` as a Ray task of 1 CPU (``--ray-fusion cluster``)."""
+
+    def __init__(self, ray: ModuleType) -> None:
+        from zipmvs_ros.distributed.worker import fuse_and_write
+
+        self.ray = ray
+        self.task = ray.remote(num_cpus=1, max_retries=1)(fuse_and_write)
+
+
 def _worker_count(ray: ModuleType, args: argparse.Namespace, gpus: float) -> int:
     resources = ray.cluster_resources()
     fit = int(resources.get("CPU", 0) // args.ray_cpus)
@@ -148,19 +158,29 @@ def _worker_count(ray: ModuleType, args: argparse.Namespace, gpus: float) -> int
     return wanted
 
 
-def _finish(job: InputJob, args: argparse.Namespace, extra: dict[str, Any]) -> None:
-    """Fuse and write ``job``'s result (its views are all there); adds the time taken to ``job.fusion_s``."""
+def _finish(job: InputJob, args: argparse.Namespace, extra: dict[str, Any], remote: Any = None) -> None:
+    """Fuse and write ``job``'s result (its views are all there): here, or with the Ray task ``remote``
+    (:func:`.worker.fuse_and_write`); adds the time taken to ``job.fusion_s``."""
     if job.prep is None or job.store is None:
         return
     t0 = time.perf_counter()
     frames = job.prep.scene.frames
     views = [job.views[frames[i].name] for i in job.prep.refs]
+    info = {**extra, "distributed": {**extra["distributed"], "resumed_views": job.resumed}}
     try:
-        with ResultDir(job.out, overwrite=args.overwrite) as out:
-            info = {**extra, "distributed": {**extra["distributed"], "resumed_views": job.resumed}}
-            job.summary = cli.write_result(out, job.prep, views, args, info, job.t_start)
+        if remote is None:
+            with ResultDir(job.out, overwrite=args.overwrite) as out:
+                job.summary = cli.write_result(out, job.prep, views, args, info, job.t_start)
+        else:
+            started = time.time() - (time.perf_counter() - job.t_start)
+            job.summary = remote.ray.get(remote.task.remote(job.prep, views, args, info, started, job.out.resolve()))
     except (ZipMVSError, OSError) as err:
         job.fail(err)
+        return
+    except Exception as err:  # noqa: BLE001 - a Ray error of the fusion task (lost worker, ...)
+        if remote is None or not isinstance(err, remote.ray.exceptions.RayError):
+            raise
+        job.fail(f"fusion task: {err}")
         return
     finally:
         job.fusion_s += time.perf_counter() - t0
@@ -212,7 +232,11 @@ def run_job(args: argparse.Namespace, on_result: ResultHook | None = None) -> Jo
         ray = connect(spec, args.verbose)
         bar = None
         # Fusion runs beside the scheduling loop, so the actors keep getting views meanwhile.
-        fusing = ThreadPoolExecutor(max_workers=1, thread_name_prefix="zipmvs-fusion")
+        on_cluster = args.ray_fusion == "cluster"
+        remote = _FusionTask(ray) if on_cluster else None
+        fusing = ThreadPoolExecutor(max_workers=min(32, len(jobs)) if on_cluster else 1,
+                                    thread_name_prefix="zipmvs-fusion")
+        scheduler = None
         fusions: list[Future] = []
         finished = False
         try:
@@ -222,10 +246,10 @@ def run_job(args: argparse.Namespace, on_result: ResultHook | None = None) -> Jo
             extra = {"weights": weights, "device": scheduler.slots[0].info.get("device", args.device),
                      "torch_threads": threads, "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY"),
                      "distributed": {"ray": args.ray, "workers": n_workers, "cpus_per_worker": args.ray_cpus,
-                                     "gpus_per_worker": gpus}}
+                                     "gpus_per_worker": gpus, "fusion": args.ray_fusion}}
             for job in jobs:  # every view kept from an earlier run
                 if job.status == "running" and len(job.views) == job.total:
-                    fusions.append(fusing.submit(_finish, job, args, extra))
+                    fusions.append(fusing.submit(_finish, job, args, extra, remote))
             refs: dict[int, list[Any]] = {}
             for job in jobs:
                 if job.status == "running":
@@ -245,7 +269,7 @@ def run_job(args: argparse.Namespace, on_result: ResultHook | None = None) -> Jo
                     on_result(task, view, slot)
                 if len(job.views) == job.total:
                     refs.pop(job.position, None)
-                    fusions.append(fusing.submit(_finish, job, args, extra))
+                    fusions.append(fusing.submit(_finish, job, args, extra, remote))
 
             def failed(task: ViewTask, err: BaseException) -> None:
                 jobs[task.job].fail(f"view {task.name}: {err}")
@@ -258,10 +282,12 @@ def run_job(args: argparse.Namespace, on_result: ResultHook | None = None) -> Jo
         finally:
             if bar is not None:
                 bar.close()
-            ray.shutdown()
+            if scheduler is not None:
+                scheduler.stop()  # every view is in (or the run stops): the actors' CPUs go to fusion tasks
             t_wait = time.perf_counter()
             fusing.shutdown(wait=True, cancel_futures=not finished)  # a fusion under way completes
             fusion_wait_s = time.perf_counter() - t_wait
+            ray.shutdown()
         for future in fusions:
             future.result()  # re-raises what is not an input's own failure (those are in job.error)
     summary = _run_summary(args, jobs, total, resumed, stats, worker_info, n_workers, time.perf_counter() - t_start,
@@ -278,13 +304,16 @@ def _run_summary(args: argparse.Namespace, jobs: list[InputJob], total: int, res
                  workers: list[dict[str, Any]], n_workers: int, wall_s: float,
                  fusion_wait_s: float) -> dict[str, Any]:
     computed = sum(w.get("views", 0) for w in workers)
+    run_s = 0.0 if stats is None else stats.run_s
     for w in workers:
         busy = w.get("busy_s")
         w["views_per_busy_s"] = round(w["views"] / busy, 4) if busy else None
+        # share of the depth-map phase this worker spent in forwards: < 1 means it waited for the driver
+        w["busy_share"] = round(busy / run_s, 3) if busy and run_s > 0 else None
     driver_s = 0.0 if stats is None else stats.driver_s
     fusion_s = sum(j.fusion_s for j in jobs)
     return {
-        "ray": args.ray, "workers": n_workers, "cpus_per_worker": args.ray_cpus,
+        "ray": args.ray, "workers": n_workers, "cpus_per_worker": args.ray_cpus, "fusion": args.ray_fusion,
         "inputs": [{"path": str(j.path), "out": str(j.out), "status": j.status, "views": j.total,
                     "resumed_views": j.resumed, "error": j.error} for j in jobs],
         "views": total, "views_computed": computed, "views_resumed": resumed,

@@ -181,6 +181,14 @@ class Scheduler:
         self.stats.driver_s += time.perf_counter() - t_mark
         self.stats.run_s += time.perf_counter() - t_begin
 
+    def stop(self) -> None:
+        """End every actor (frees their CPUs and GPUs, e.g. for fusion tasks)."""
+        for slot in self.slots:
+            if slot.alive:
+                self.ray.kill(slot.handle)
+                slot.alive = False
+        self._probes.clear()
+
     def _probe_done(self, ref: Any) -> None:
         """A replacement answered its first call: ready for views, or dead."""
         slot = self._probes.pop(ref)

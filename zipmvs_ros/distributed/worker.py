@@ -94,3 +94,17 @@ class DepthWorker:
         return {"host": socket.gethostname(), "pid": os.getpid(), "device": str(self.estimator.device),
                 "torch_threads": torch.get_num_threads(), "views": self.views, "busy_s": round(self.busy_s, 3)}
 
+
+
+def fuse_and_write(prep: Any, views: list[ViewEstimate], args: Any, extra: dict[str, Any], started: float,
+                   out_dir: Path) -> dict[str, Any]:
+    """``--ray-fusion cluster``: one input's fusion and outputs, as a Ray task; returns its summary.
+
+    ``started`` is the input's start on ``time.time`` (the task may run on another machine);
+    ``out_dir`` must be reachable at the same path here.
+    """
+    from zipmvs_ros.offline import ResultDir
+    from zipmvs_ros.tools.reconstruct import write_result
+
+    with ResultDir(out_dir, overwrite=args.overwrite) as out:
+        return write_result(out, prep, views, args, extra, started, clock=time.time)

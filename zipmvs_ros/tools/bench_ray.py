@@ -12,8 +12,10 @@ interface, run the benchmark inside a private network namespace (as root)::
 Figures per configuration: views, wall time of the whole process, compute wall time (Ray: first
 view submitted to last result, fusion in the driver included; single process: the network time
 of its views only), views per second over that, mean network time per view, driver time per view outside waiting (receiving a result,
-storing it, scheduling the next) with and without fusion, and the data each view moves
-(frames in, depth and confidence out).
+storing it, scheduling the next; fusion runs in its own driver thread and is reported apart), the
+share of the depth-map phase each worker spent in forwards, and the data each view moves (frames
+in, depth and confidence out). ``--workers 1,2,1,2`` alternates the configurations, which evens
+out a machine whose load changes.
 """
 from __future__ import annotations
 
@@ -80,8 +82,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                         "views_per_s": round(views / network, 4),
                         "mean_forward_s": round(network / views, 4), "driver_overhead_s_per_view": None})
         cpus = max(args.workers)
-        for workers in args.workers:
-            out = Path(tmp) / f"ray{workers}"
+        for k, workers in enumerate(args.workers):
+            out = Path(tmp) / f"ray{k}-{workers}"
             wall = _reconstruct([*common, "--out", str(out), "--ray", f"local:{cpus}", "--ray-workers", str(workers),
                                  "--threads", "1"])
             run_summary = json.loads((out / "run_summary.json").read_text())
@@ -96,6 +98,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 "fusion_s": run_summary["fusion_s"], "fusion_wait_s": run_summary["fusion_wait_s"],
                 "worker_startup_s": run_summary["worker_startup_s"],
                 "per_worker_views": [w["views"] for w in run_summary["per_worker"]],
+                "per_worker_busy_share": [w.get("busy_share") for w in run_summary["per_worker"]],
             })
         moved = _view_bytes(summaries[0], args.num_views)
     base = next((r for r in results if r["workers"] == 1), results[0])

@@ -25,7 +25,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
@@ -128,6 +128,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="GPUs each actor reserves (default 1 with a cuda --device, else 0)")
     g.add_argument("--ray-retries", type=int, default=3,
                    help="times a view is tried again on another actor after its actor died")
+    g.add_argument("--ray-fusion", choices=("driver", "cluster"), default="driver",
+                   help="where each input's fusion and writing run: a thread of this process, or a Ray task of "
+                        "1 CPU (the output folder must then be at the same path on every machine)")
     g.add_argument("--resume", action="store_true",
                    help="(with --ray) keep the views an interrupted run finished (<out>/.zipmvs-views) and "
                         "compute only the rest; inputs already complete are skipped")
@@ -267,10 +270,11 @@ def prepare_input(args: argparse.Namespace, path: Path) -> PreparedInput:
 
 
 def write_result(out: Any, prep: PreparedInput, views: Sequence[Any], args: argparse.Namespace,
-                 extra: dict[str, Any], t_start: float) -> dict[str, Any]:
+                 extra: dict[str, Any], t_start: float, clock: Callable[[], float] = time.perf_counter) -> dict[str, Any]:
     """Fuse ``views`` and write every output of one input into the open ResultDir ``out``, then commit it.
 
-    ``extra`` goes into summary.json after the input's description; ``wall_time_s`` counts from ``t_start``.
+    ``extra`` goes into summary.json after the input's description; ``wall_time_s`` counts from ``t_start``
+    on ``clock`` (``time.time`` where the start was taken on another machine).
     """
     from zipmvs_ros.data.inputs import InputKind
     from zipmvs_ros.data.result_bag import ResultView, write_result_mcap
@@ -294,7 +298,7 @@ def write_result(out: Any, prep: PreparedInput, views: Sequence[Any], args: argp
                   "image_hw": list(scene.frames[0].hw), "depth_range_origin": scene.depth_range_origin,
                   "world_frame": scene.world_frame},
         **extra,
-        "wall_time_s": round(time.perf_counter() - t_start, 2),
+        "wall_time_s": round(clock() - t_start, 2),
         "outputs": outputs + ["summary.json"],
     }
     summary = summary_dict(scene.frames, scene.depth_ranges, rec, prep.config, described)
