@@ -206,9 +206,9 @@ def run_job(args: argparse.Namespace, on_result: ResultHook | None = None) -> Jo
     """
     t_start = time.perf_counter()
     spec = parse_spec(args.ray)
-    inference_hw = cli._inference_hw(args)
+    inference_hw = cli.inference_size(args)
     outs = cli.output_dirs(args.input, args.out)
-    weights = cli._weights_info(args.weights)
+    weights = cli.weights_info(args.weights)
     gpus = args.ray_gpus if args.ray_gpus is not None else (1.0 if args.device.startswith("cuda") else 0.0)
     threads = args.threads if args.threads is not None else max(1, int(args.ray_cpus))
     settings = WorkerSettings(weights=args.weights, device=args.device, threads=threads,
@@ -254,7 +254,7 @@ def run_job(args: argparse.Namespace, on_result: ResultHook | None = None) -> Jo
             for job in jobs:
                 if job.status == "running":
                     refs[job.position] = [ray.put(dataclasses.replace(f, depth_gt=None)) for f in job.prep.scene.frames]
-            bar = cli._progress(total, args.no_progress, initial=resumed)
+            bar = cli.progress_bar(total, args.no_progress, initial=resumed)
 
             def stored(task: ViewTask, view: ViewEstimate, slot: WorkerSlot) -> None:
                 job = jobs[task.job]

@@ -77,22 +77,26 @@ class DepthWorker:
         self.measured: dict[tuple[tuple[int, int], int], float | None] = {}
         self.views = 0
         self.busy_s = 0.0
+        self.cpu_s = 0.0
 
     def estimate(self, task: ViewTask, ref: Frame, *sources: Frame) -> ViewEstimate:
         """Depth of ``task``'s reference ``ref`` from ``sources`` (the frames of ``task.sources``)."""
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         view = estimate_view(self.estimator, task.index, ref, sources, task.sources, task.depth_range, self.mode,
                              self.measured)
         self.views += 1
         self.busy_s += time.perf_counter() - t0
+        self.cpu_s += time.process_time() - c0
         return view
 
     def info(self) -> dict[str, Any]:
-        """Where the actor runs and what it did: host, pid, device, threads, views, busy seconds."""
+        """Where the actor runs and what it did: host, pid, device, threads, views, busy seconds and CPU
+        seconds (all threads of the process) in forwards."""
         import torch
 
         return {"host": socket.gethostname(), "pid": os.getpid(), "device": str(self.estimator.device),
-                "torch_threads": torch.get_num_threads(), "views": self.views, "busy_s": round(self.busy_s, 3)}
+                "torch_threads": torch.get_num_threads(), "views": self.views, "busy_s": round(self.busy_s, 3),
+                "cpu_s": round(self.cpu_s, 3)}
 
 
 

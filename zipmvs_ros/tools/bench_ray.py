@@ -13,8 +13,10 @@ Figures per configuration: views, wall time of the whole process, compute wall t
 view submitted to last result, fusion in the driver included; single process: the network time
 of its views only), views per second over that, mean network time per view, driver time per view outside waiting (receiving a result,
 storing it, scheduling the next; fusion runs in its own driver thread and is reported apart), the
-share of the depth-map phase each worker spent in forwards, and the data each view moves (frames
-in, depth and confidence out). ``--workers 1,2,1,2`` alternates the configurations, which evens
+share of the depth-map phase each worker spent in forwards, the CPU seconds per forward (which,
+unlike wall times, other load on the machine barely changes: equal CPU per view with 1 and 2
+workers means two workers on two free cores give twice the views), and the data each view moves
+(frames in, depth and confidence out). ``--workers 1,2,1,2`` alternates the configurations, which evens
 out a machine whose load changes.
 """
 from __future__ import annotations
@@ -99,6 +101,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 "worker_startup_s": run_summary["worker_startup_s"],
                 "per_worker_views": [w["views"] for w in run_summary["per_worker"]],
                 "per_worker_busy_share": [w.get("busy_share") for w in run_summary["per_worker"]],
+                "cpu_s_per_view": round(sum(w.get("cpu_s", 0.0) for w in run_summary["per_worker"]) / views, 4),
             })
         moved = _view_bytes(summaries[0], args.num_views)
     base = next((r for r in results if r["workers"] == 1), results[0])

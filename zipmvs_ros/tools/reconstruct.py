@@ -158,7 +158,8 @@ def parse_view_ids(text: str | None, names: Sequence[str]) -> tuple[str, ...] | 
     return tuple(out)
 
 
-def _inference_hw(args: argparse.Namespace) -> tuple[int, int] | None:
+def inference_size(args: argparse.Namespace) -> tuple[int, int] | None:
+    """The fixed (height, width) of --height/--width, or None for the memory planner (InputError if inconsistent)."""
     if (args.height is None) != (args.width is None):
         raise InputError("give --height and --width together (or --max-dim alone)")
     if args.height is None:
@@ -184,7 +185,8 @@ def _image_topic(path: Path, topic: str) -> str:
     return topic
 
 
-def _weights_info(path: Path | None) -> dict[str, Any]:
+def weights_info(path: Path | None) -> dict[str, Any]:
+    """Path and checkpoint metadata of the weights, for summary.json."""
     from zipmvs_ros.model.checkpoint import default_weights_path, read_checkpoint
 
     resolved = default_weights_path() if path is None else path
@@ -193,7 +195,8 @@ def _weights_info(path: Path | None) -> dict[str, Any]:
             "metadata": {k: v for k, v in meta.items() if isinstance(v, (str, int, float, bool))}}
 
 
-def _progress(total: int, disabled: bool, initial: int = 0) -> Any:
+def progress_bar(total: int, disabled: bool, initial: int = 0) -> Any:
+    """One tqdm bar over ``total`` views on stderr (views/s, ETA); silent when not a terminal."""
     from tqdm import tqdm
 
     return tqdm(total=total, initial=initial, unit="view", desc="depth maps",
@@ -342,14 +345,14 @@ def _run(args: argparse.Namespace, path: Path, out_dir: Path) -> dict[str, Any]:
     import torch
 
     t_start = time.perf_counter()
-    inference_hw = _inference_hw(args)
+    inference_hw = inference_size(args)
     out = ResultDir(out_dir, overwrite=args.overwrite)  # refuses an earlier result before any work
     prep = prepare_input(args, path)
-    weights = _weights_info(args.weights)
+    weights = weights_info(args.weights)
     estimator = load_estimator(args.weights, args.device, args.max_memory_mb, inference_hw, args.max_dim)
 
     with out:
-        bar = _progress(len(prep.refs), args.no_progress)
+        bar = progress_bar(len(prep.refs), args.no_progress)
         try:
             views = estimate_views(estimator, prep.scene.frames, prep.scene.depth_ranges, prep.refs, prep.ranked,
                                    prep.config, on_view=lambda v: bar.update(1))
