@@ -185,6 +185,17 @@ def test_threads_apply_to_the_call_only(scene: dict, tmp_path: Path) -> None:
     assert torch.get_num_threads() == before
 
 
+def test_empty_cloud_says_why(scene: dict, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """Two views cannot give a pixel 3 consistent neighbours: the summary line says so."""
+    out = tmp_path / "two"
+    assert reconstruct.main([str(scene["mvs"]), "--out", str(out), *FAST, "--views", "0,1",
+                             "--min-consistent", "3"]) == 0
+    line = capsys.readouterr().out
+    assert "0 points (every view has fewer reconstructed neighbours (1 at most" in line
+    assert "--min-consistent=3" in line
+    assert "min-consistent" in json.loads((out / "summary.json").read_text())["empty_reason"]
+
+
 def test_existing_result_is_kept_without_overwrite(scene: dict, tmp_path: Path,
                                                    caplog: pytest.LogCaptureFixture) -> None:
     out = tmp_path / "out"

@@ -372,6 +372,20 @@ def bright_mask(image: np.ndarray, min_intensity: int, radius: int = 1) -> np.nd
     return cv2.dilate(bright, kernel).astype(bool)
 
 
+def empty_cloud_reason(rec: Reconstruction, config: OfflineConfig) -> str:
+    """Why fusion kept no point: too few reconstructed neighbours per view, or every pixel failed the checks."""
+    need = config.fusion.min_consistent
+    short = sum(len(s) < need for s in rec.fusion_sources)
+    if short == len(rec.views):
+        most = max((len(s) for s in rec.fusion_sources), default=0)
+        return (f"every view has fewer reconstructed neighbours ({most} at most among the {len(rec.views)} "
+                f"views estimated) than --min-consistent={need}: add reference views (--views) or lower "
+                "--min-consistent")
+    return (f"no pixel of the {len(rec.views) - short} views with {need}+ neighbours passed confidence > "
+            f"{config.fusion.conf_threshold:g} and the consistency checks (--geo-pixel, --geo-depth) with "
+            f"{need} of them")
+
+
 def fuse_views(frames: Sequence[Frame], views: Sequence[ViewEstimate], ranked: Sequence[Sequence[int]],
                config: OfflineConfig) -> Reconstruction:
     """Fuse the estimated depth maps with :func:`fuse_depth_maps` (+ normals, voxel downsampling)."""
@@ -550,6 +564,7 @@ def summary_dict(frames: Sequence[Frame], depth_ranges: Sequence[tuple[float, fl
         "num_views": len(rec.views),
         "total_points": int(rec.xyz.shape[0]),
         "fused_points": rec.fused_points,
+        "empty_reason": empty_cloud_reason(rec, config) if rec.xyz.shape[0] == 0 else "",
         "mean_runtime_s": round(float(timed.mean()), 4),
         "mean_runtime_views": int(timed.size),
         "total_runtime_s": round(float(runtimes.sum()), 3),

@@ -199,7 +199,8 @@ def spread_sources(seq: SevenScenesSequence, ranked: list[int], need: int, media
 
 
 def load_view_set(seq: SevenScenesSequence, ref: int, n_views: int, window: tuple[int, int] = (5, 20),
-                  pool: int = 0, rng: np.random.Generator | None = None, spread: bool = True) -> ViewSet:
+                  pool: int = 0, rng: np.random.Generator | None = None, spread: bool = True,
+                  allowed: set[int] | None = None) -> ViewSet:
     """Reference ``ref`` with ``n_views - 1`` sources from positions ref ± window[0]..window[1].
 
     Args:
@@ -208,9 +209,11 @@ def load_view_set(seq: SevenScenesSequence, ref: int, n_views: int, window: tupl
         spread: with pool 0, skip near-duplicate sources (:func:`spread_sources`) rather than
             taking the ``n_views - 1`` best, which on a slow stretch of video are often adjacent
             frames on one side of the reference.
+        allowed: only these positions may be sources (e.g. the frames of a bag); None: any.
     """
     lo, hi = window
-    candidates = [ref + s * d for d in range(lo, hi + 1) for s in (-1, 1) if 0 <= ref + s * d < len(seq.numbers)]
+    candidates = [ref + s * d for d in range(lo, hi + 1) for s in (-1, 1) if 0 <= ref + s * d < len(seq.numbers)
+                  and (allowed is None or ref + s * d in allowed)]
     ref_frame = seq.frame(ref, with_depth=True)
     ranked = [c for c, _ in rank_sources(seq, ref, candidates, ref_frame.depth_gt)]
     need = n_views - 1
@@ -237,3 +240,38 @@ def split_positions(n_frames: int, val_fraction: float = 0.2, gap: int = 20) -> 
     n_val = max(1, int(round(n_frames * val_fraction)))
     start = n_frames - n_val
     return list(range(0, max(0, start - gap))), list(range(start, n_frames))
+
+
+def heldback_positions(seq: SevenScenesSequence) -> list[int]:
+    """Positions of the held-back (validation) block: the last 20 % (:func:`split_positions`)."""
+    return split_positions(len(seq.numbers))[1]
+
+
+def stream_frames(seq: SevenScenesSequence, positions: list[int], hz: float, start_ns: int,
+                  hw: tuple[int, int] | None = None, frame_id: str = "camera_optical_frame") -> list[Frame]:
+    """Frames at ``positions`` as a camera stream: stamped ``start_ns + i / hz`` in order, no GT.
+
+    Args:
+        hw: (H, W) to resize the images to (K scaled with them; None keeps 640x480).
+        frame_id: header frame of the camera topics.
+    Returns:
+        One :class:`Frame` per position, ``name`` the 7-Scenes frame number (6 digits).
+    """
+    import cv2
+
+    from zipmvs_ros.core.camera import scale_intrinsics
+
+    if not hz > 0:
+        raise InputError(f"hz must be > 0, got {hz}")
+    if not positions or min(positions) < 0 or max(positions) >= len(seq.numbers):
+        raise InputError(f"positions must be in 0..{len(seq.numbers) - 1}, got {positions[:1]}..{positions[-1:]}")
+    out = []
+    for i, pos in enumerate(positions):
+        frame = seq.frame(pos)
+        if hw is not None and tuple(hw) != frame.hw:
+            image = cv2.resize(frame.image, (hw[1], hw[0]), interpolation=cv2.INTER_AREA)
+            frame = Frame(image, scale_intrinsics(frame.K, frame.hw, hw), frame.world_T_cam, name=frame.name)
+        frame.stamp_ns = int(start_ns + round(i * 1e9 / hz))
+        frame.frame_id = frame_id
+        out.append(frame)
+    return out

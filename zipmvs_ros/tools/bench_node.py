@@ -12,6 +12,14 @@ Example (the shipped bags are recorded at 5 Hz)::
 
     zipmvs-bench-node --bag bags/space_flyaround --duration 60 --json space.json
 
+A real sequence with GT: ``--gt DIR`` on a bag from ``zipmvs-make-bag --sevenscenes DIR`` plays
+the bag once (``--once``), waits for the node to finish its last inference, keeps every published
+map and scores it against the frame's GT depth and against the offline network on the same
+reference with the recorded range and the best sources (:mod:`zipmvs_ros.tools.node_gt`)::
+
+    zipmvs-make-bag out/7s --sevenscenes ../shared/data/sevenscenes_seq --hz 10
+    zipmvs-bench-node --bag out/7s --gt ../shared/data/sevenscenes_seq --rate 0.25 --json 7s.json
+
 Children run with ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST and, unless ROS_DOMAIN_ID is set, a
 domain derived from this process id, so a benchmark never talks to the network.
 """
@@ -61,6 +69,8 @@ class BenchReport:
     rss_first_quarter_mb: float = float("nan")
     rss_last_quarter_mb: float = float("nan")
     node_exit_status: int | None = None
+    gt_summary: dict[str, float] = field(default_factory=dict)  # --gt: tools/node_gt.GTReport.summary
+    gt_frames: list[dict[str, object]] = field(default_factory=list)  # --gt: one FrameScore per map
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -78,6 +88,16 @@ def build_parser() -> argparse.ArgumentParser:
                    help="pass the bag's recorded depth range (widened by --depth-margin) as depth.min/max")
     p.add_argument("--depth-margin", type=float, default=0.2, help="widening of --recorded-range (default 0.2)")
     p.add_argument("--gt-topic", default="/camera/depth_gt", help="ground-truth depth topic of the bag")
+    p.add_argument("--gt", type=Path, default=None, metavar="DIR",
+                   help="7-Scenes folder of a zipmvs-make-bag --sevenscenes bag: score every map against its "
+                        "GT and the offline network (implies --once)")
+    p.add_argument("--once", action="store_true",
+                   help="play the bag once (not looped) and stop after the node's last inference")
+    p.add_argument("--no-offline", action="store_true", help="with --gt: skip the offline network")
+    p.add_argument("--offline-cache", type=Path, default=None, metavar="JSON",
+                   help="with --gt: offline scores kept here between runs (same weights)")
+    p.add_argument("--drain-timeout", type=float, default=60.0,
+                   help="--once: longest wait for the node's last inference after the bag ends (s)")
     p.add_argument("--json", type=Path, default=None, help="also write the report as JSON here")
     p.add_argument("--start-timeout", type=float, default=120.0, help="seconds to wait for the node")
     p.add_argument("-v", "--verbose", action="store_true")
@@ -185,6 +205,9 @@ def run(args: argparse.Namespace) -> BenchReport:
     latencies: list[float] = []
     diag: dict[str, str] = {}
     gt_by_stamp: dict[int, np.ndarray] = {}
+    once = args.once or args.gt is not None
+    maps: dict[int, np.ndarray] = {}  # --gt: every published map by stamp
+    last_depth = [time.monotonic()]
     agreement: list[tuple[float, float, float]] = []
 
     def on_image(msg: Image) -> None:
@@ -195,7 +218,10 @@ def run(args: argparse.Namespace) -> BenchReport:
 
     def on_depth(msg: Image) -> None:
         report.depth_received += 1
+        last_depth[0] = time.monotonic()
         stamp = stamp_to_ns(msg.header.stamp)
+        if args.gt is not None:
+            maps[stamp] = image_to_depth(msg)
         t_img = image_arrival.get(stamp)
         if t_img is not None:
             latencies.append(time.monotonic() - t_img)
@@ -229,7 +255,8 @@ def run(args: argparse.Namespace) -> BenchReport:
         if not diag:
             raise RuntimeError(f"zipmvs_node did not come up within {args.start_timeout:g} s "
                                f"(exit status {node.poll()})")
-        replay = subprocess.Popen([sys.executable, "-m", "zipmvs_ros.tools.replay", str(args.bag), "--loop",
+        replay = subprocess.Popen([sys.executable, "-m", "zipmvs_ros.tools.replay", str(args.bag),
+                                   *([] if once else ["--loop"]),
                                    "--rate", str(args.rate), "--wait-subscribers", "2", "--wait-timeout", "60"],
                                   env=env, stdout=subprocess.DEVNULL)
         while report.images_received == 0 and replay.poll() is None and time.monotonic() < deadline + 60:
@@ -242,6 +269,8 @@ def run(args: argparse.Namespace) -> BenchReport:
             if now >= next_rss:
                 report.rss_samples.append((round(now - t0, 1), round(_rss_mb(node.pid), 1)))
                 next_rss += RSS_PERIOD_S
+        if once:
+            _drain(executor, node, diag, last_depth, args.drain_timeout)
         report.duration_s = round(time.monotonic() - t0, 1)
         end = time.monotonic() + 3.0
         while time.monotonic() < end:  # last diagnostics report
@@ -271,7 +300,38 @@ def run(args: argparse.Namespace) -> BenchReport:
         report.rss_first_quarter_mb = round(float(np.median(rss[:q])), 1)
         report.rss_last_quarter_mb = round(float(np.median(rss[-q:])), 1)
     report.node_diagnostics = dict(diag)
+    if args.gt is not None:
+        from zipmvs_ros.tools.node_gt import format_gt_report, score_maps
+
+        n_views = _param_value(args, "views.n_views", 5)
+        gt = score_maps(maps, args.bag, args.gt, offline=not args.no_offline, n_views=int(n_views),
+                        cache=args.offline_cache)
+        report.gt_summary = gt.summary()
+        report.gt_frames = [asdict(f) | {"meets_target": f.meets_target} for f in gt.frames]
+        LOG.info("%s", format_gt_report(gt))
     return report
+
+
+def _param_value(args: argparse.Namespace, name: str, default: float) -> float:
+    """A numeric node parameter from the -p overrides (the params file's value is not read)."""
+    for override in args.param:
+        key, _, value = override.partition(":=")
+        if key == name:
+            return float(value)
+    return default
+
+
+def _drain(executor: object, node: subprocess.Popen, diag: dict[str, str], last_depth: list[float],
+           timeout_s: float) -> None:
+    """After a single pass: spin until the node reports no job pending or running (and 2 s passed
+    without a map), the node exits, or ``timeout_s``."""
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end and node.poll() is None:
+        executor.spin_once(timeout_sec=0.1)  # type: ignore[attr-defined]
+        idle = diag.get("jobs_pending") == "0" and diag.get("worker_busy") == "False"
+        if idle and time.monotonic() - last_depth[0] > 2.0:
+            return
+    LOG.warning("node still busy %.0f s after the bag ended", timeout_s)
 
 
 def format_report(r: BenchReport) -> str:
@@ -293,7 +353,18 @@ def format_report(r: BenchReport) -> str:
         "node diagnostics: " + ", ".join(f"{k}={d[k]}" for k in keys if k in d),
         f"node exit status after SIGTERM: {r.node_exit_status}",
     ]
+    if r.gt_summary:
+        g = r.gt_summary
+        lines.append(f"GT frames: {g['refs_covered']} of {g['frames_in_bag']} covered; node within 1/2/5 % "
+                     f"{_pct(g, 'node')}, abs rel {g.get('node_abs_rel', float('nan')):.3f}; offline "
+                     f"{_pct(g, 'offline')}, abs rel {g.get('offline_abs_rel', float('nan')):.3f}; "
+                     f"meeting the target {g.get('meets_target', float('nan')):.0%}")
     return "\n".join(lines)
+
+
+def _pct(summary: dict[str, float], who: str) -> str:
+    return " / ".join(f"{100 * summary.get(f'{who}_{k}', float('nan')):.1f}"
+                      for k in ("within_1pct", "within_2pct", "within_5pct"))
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,9 +1,17 @@
-"""``zipmvs-make-bag``: render a synthetic camera sequence and write it as a rosbag2 MCAP bag.
+"""``zipmvs-make-bag``: render a synthetic camera sequence (or a 7-Scenes block) as a rosbag2 MCAP bag.
 
 Example::
 
     zipmvs-make-bag bags/space_flyaround --family space --motion orbit --frames 30 --hz 5 \\
         --size 256x320 --seed 1
+    zipmvs-make-bag out/sevenscenes_heldback --sevenscenes ../shared/data/sevenscenes_seq --hz 10
+
+``--sevenscenes DIR`` writes the sequence's held-back block (the last 20 %, the frames zipmvs-train
+validates on; ``--positions A:B`` for another block) instead of rendering: the real images with
+their colour intrinsics and tracked poses, no GT depth and no depth range in the bag info (the
+node must find the range itself); the info records ``sevenscenes_root`` and the ``positions``, so
+``zipmvs-bench-node --gt`` can score each map against the folder's GT depth. ``--size`` resizes
+(default: 480x640 as recorded); ``--frames``, ``--family``, ``--seed`` and ``--motion`` do not apply.
 
 Topics (header.frame_id "camera_optical_frame" unless told otherwise):
 
@@ -54,7 +62,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--family", choices=FAMILIES, default="space", help="scene family (default space)")
     p.add_argument("--frames", type=int, default=30, help="number of frames (default 30)")
     p.add_argument("--hz", type=float, default=5.0, help="frame rate of the stamps (default 5)")
-    p.add_argument("--size", type=parse_size, default=(256, 320), help="HxW (default 256x320)")
+    p.add_argument("--size", type=parse_size, default=None,
+                   help="HxW (default 256x320; with --sevenscenes the recorded 480x640)")
     p.add_argument("--seed", type=int, default=0, help="scene seed (default 0)")
     p.add_argument("--motion", choices=MOTIONS, default=None,
                    help="camera motion (default: orbit for space, forward for ground)")
@@ -69,6 +78,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pose-type", choices=POSE_TYPES, default="PoseStamped", help="pose message type")
     p.add_argument("--body-T-camera", type=float, nargs=7, default=None, metavar=("X", "Y", "Z", "QX", "QY", "QZ", "QW"),
                    help="camera optical frame in the body frame: the pose topic then carries world_T_body")
+    p.add_argument("--sevenscenes", type=Path, default=None, metavar="DIR",
+                   help="write this 7-Scenes sequence's held-back block instead of rendering a scene")
+    p.add_argument("--positions", default=None, metavar="A:B",
+                   help="with --sevenscenes: positions A..B-1 of the sorted frames (default: the held-back block)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing bag directory")
     return p
 
@@ -83,6 +96,9 @@ def main(argv: list[str] | None = None) -> int:
     if not args.hz > 0:
         print("error: --hz must be positive", file=sys.stderr)
         return 2
+    if args.sevenscenes is not None:
+        return _sevenscenes_bag(args)
+    args.size = args.size or (256, 320)
     motion = args.motion or DEFAULT_MOTION[args.family]
     try:
         from zipmvs_ros.data.synthetic import render_sequence
@@ -119,6 +135,42 @@ def main(argv: list[str] | None = None) -> int:
     size_mb = sum(f.stat().st_size for f in out.iterdir()) / 1e6
     print(f"wrote {out}: {len(frames)} frames {args.size[0]}x{args.size[1]} at {args.hz:g} Hz, "
           f"depth {depth_min:.3f}..{depth_max:.3f}, {size_mb:.1f} MB")
+    return 0
+
+
+def _parse_positions(text: str | None, n_frames: int) -> list[int] | None:
+    if text is None:
+        return None
+    try:
+        a, b = (int(x) for x in text.split(":"))
+    except ValueError:
+        raise ZipMVSError(f"--positions must be A:B (two integers), got {text!r}") from None
+    if not 0 <= a < b <= n_frames:
+        raise ZipMVSError(f"--positions {text}: need 0 <= A < B <= {n_frames} (frames in the sequence)")
+    return list(range(a, b))
+
+
+def _sevenscenes_bag(args: argparse.Namespace) -> int:
+    """Write a block of a 7-Scenes sequence as a camera stream (see the module docstring)."""
+    from zipmvs_ros.data.bags import write_sequence
+    from zipmvs_ros.data.sevenscenes import heldback_positions, open_sequence, stream_frames
+
+    try:
+        seq = open_sequence(args.sevenscenes)
+        positions = _parse_positions(args.positions, len(seq.numbers)) or heldback_positions(seq)
+        frames = stream_frames(seq, positions, args.hz, int(round(args.start_sec * 1e9)), args.size, args.frame_id)
+        info = {"generator": "zipmvs-make-bag --sevenscenes", "sevenscenes_root": str(seq.root.resolve()),
+                "sequence": seq.name, "positions": positions, "frame_numbers": [seq.numbers[p] for p in positions],
+                "frames": len(frames), "hz": args.hz, "size": list(frames[0].hw),
+                "image_format": args.compressed or "raw", "pose_type": args.pose_type}
+        out = write_sequence(args.out, frames, info, overwrite=args.overwrite, compress=args.compress,
+                             image_format=args.compressed or "raw", pose_type=args.pose_type)
+    except ZipMVSError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
+    size_mb = sum(f.stat().st_size for f in out.iterdir()) / 1e6
+    print(f"wrote {out}: {len(frames)} frames of {seq.name} (positions {positions[0]}..{positions[-1]}) "
+          f"{frames[0].hw[0]}x{frames[0].hw[1]} at {args.hz:g} Hz, no depth, {size_mb:.1f} MB")
     return 0
 
 

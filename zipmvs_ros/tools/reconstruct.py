@@ -271,7 +271,8 @@ def summary_line(summary: dict[str, Any]) -> str:
     hw = summary["views"][0]["inference_hw"] if summary["views"] else ["?", "?"]
     peak = summary.get("max_peak_mb")
     peak_text = f", peak {peak:.0f} MB" if peak is not None else ""
-    return (f"{summary['num_views']} views, {summary['total_points']} points, "
+    why = f" ({summary['empty_reason']})" if summary.get("empty_reason") else ""
+    return (f"{summary['num_views']} views, {summary['total_points']} points{why}, "
             f"{summary['mean_runtime_s']:.2f} s per depth map at {hw[0]}x{hw[1]}{peak_text}")
 
 
