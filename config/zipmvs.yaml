@@ -30,10 +30,12 @@
       min_translation_ratio: 0.05  # camera motion / scene depth that makes a keyframe
       min_rotation_deg: 5.0
       eviction: "oldest"           # or "redundant" for orbits / revisits
+      pace_max_scale: 2.0          # keyframes faster than inferences: thresholds grow up to 2x (1.0: off)
     views:
       n_views: 5          # reference + up to 4 sources
       min_sources: 1      # keyframes with fewer usable sources give no depth
-      min_score: 0.001    # MVSNet view score threshold
+      min_score: 0.001    # sources scoring at or below this are not used
+      selection: "buffer" # buffer: pose distance near 8 % of the scene depth; score: MVSNet's angle score
     depth:
       # auto: each inference's range is triangulated from ORB features of the keyframe and its
       # sources with the poses (no network involved); without enough points, the range of the last

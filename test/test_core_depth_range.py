@@ -105,8 +105,8 @@ def test_bad_maps_are_rejected() -> None:
         est.update(np.ones((2, 2)), np.ones((3, 3)))
 
 
-def _features(lo: float, hi: float, median: float | None = None) -> FeatureRange:
-    return FeatureRange(lo, hi, median if median is not None else (lo * hi) ** 0.5, 100)
+def _features(lo: float, hi: float, median: float | None = None, points: int = 100) -> FeatureRange:
+    return FeatureRange(lo, hi, median if median is not None else (lo * hi) ** 0.5, points)
 
 
 def test_auto_takes_the_triangulated_range_and_falls_back_to_the_maps_then_the_envelope() -> None:
@@ -117,9 +117,10 @@ def test_auto_takes_the_triangulated_range_and_falls_back_to_the_maps_then_the_e
     assert est.current(_features(70.0, 180.0)) == pytest.approx((70.0, 180.0))
     est.update(_ramp(80.0, 150.0), used_range=(70.0, 180.0))
     assert est.current() == pytest.approx((80.0, 150.0))  # no features this time: the last map's range
-    assert est.current(_features(60.0, 200.0)) == pytest.approx((60.0, 200.0))  # features win over maps
-    # A triangulated range outside the envelope is clamped into it, keeping the minimum ratio.
-    assert est.current(_features(2000.0, 3000.0)) == pytest.approx((1000.0 / 1.2, 1000.0))
+    assert est.current(_features(60.0, 200.0)) == pytest.approx((60.0, 200.0))  # wider than the map: it wins
+    # A range outside the envelope is clamped into it, keeping the minimum ratio.
+    fresh = DepthRangeEstimator(cfg)
+    assert fresh.current(_features(2000.0, 3000.0)) == pytest.approx((1000.0 / 1.2, 1000.0))
     # "maps" mode ignores features.
     maps = DepthRangeEstimator(DepthRangeConfig(mode="maps", depth_min=0.1, depth_max=1000.0))
     assert maps.current(_features(70.0, 180.0)) == (0.1, 1000.0)
@@ -159,3 +160,50 @@ def test_collapsed_confidence_drops_the_history_and_widens_both_bounds() -> None
     assert est.current() == (0.1, 1000.0)  # the history is gone and no features: the envelope
     lo, hi = est.current(_features(10.0, 20.0))
     assert lo == pytest.approx(10.0 / 1.5) and hi == pytest.approx(30.0)
+
+
+def test_auto_near_bound_is_the_lowest_of_the_recent_trusted_ranges() -> None:
+    """A keyframe whose features miss the near part of the scene still gets the near bound that the
+    last keyframes found (history 2: the oldest range is forgotten), never below median / 6."""
+    cfg = DepthRangeConfig(mode="auto", depth_min=0.1, depth_max=100.0, history=2, min_valid_pixels=1)
+    est = DepthRangeEstimator(cfg)
+    assert est.current(_features(0.6, 4.0)) == pytest.approx((0.6, 4.0))
+    assert est.current(_features(1.2, 3.0)) == pytest.approx((0.6, 3.0))  # near part from the last one
+    assert est.current(_features(1.3, 5.5)) == pytest.approx((1.2, 5.5))  # 0.6 is 2 keyframes old
+    assert est.note == "" and est.distrusted == 0
+    assert est.current(_features(9.0, 20.0, median=12.0)) == pytest.approx((2.0, 20.0))  # 12 / 6
+
+
+@pytest.mark.parametrize("features, says", [
+    (_features(0.5, 8.0, median=2.0, points=12), "only 12 triangulated points (< 40)"),
+    (FeatureRange(0.1, 9.0, 2.2, 200, 0.156, 4.5), "14.1x nearer than their median 2.2 m"),
+])
+def test_distrusted_triangulation_falls_back_to_recent_ranges(features: FeatureRange, says: str) -> None:
+    """Too few points, or a near tail far in front of the median (the issue's 0.156 m near bound with the
+    scene at 2.2 m): the range is not used nor remembered, the note says why."""
+    cfg = DepthRangeConfig(mode="auto", depth_min=0.1, depth_max=100.0, min_valid_pixels=1)
+    est = DepthRangeEstimator(cfg)
+    assert est.current(_features(1.0, 5.0)) == pytest.approx((1.0, 5.0))
+    assert est.current(features) == pytest.approx((1.0, 5.0))
+    assert says in est.note and est.distrusted == 1
+    assert est.current(_features(1.1, 5.2)) == pytest.approx((1.0, 5.2)) and est.note == ""
+    # Nothing trusted yet: the triangulated range with its near tail cut at median / max_near_ratio.
+    alone = DepthRangeEstimator(cfg)
+    lo, hi = alone.current(features)
+    assert lo == pytest.approx(max(features.depth_min, features.median / cfg.max_near_ratio))
+    assert hi == pytest.approx(features.depth_max) and alone.note
+
+
+def test_map_far_from_the_triangulated_median_is_flagged_and_widens_the_next_range() -> None:
+    """Mass beyond the bounds that does not pile up at them: the map's median is 2x the triangulated one."""
+    cfg = DepthRangeConfig(mode="auto", depth_min=0.1, depth_max=100.0, margin=0.2, min_valid_pixels=1)
+    est = DepthRangeEstimator(cfg)
+    feats = _features(1.0, 4.0, median=1.2)
+    used = est.current(feats)
+    check = est.update(_ramp(2.0, 3.0), used_range=used, features=feats)
+    assert check.median_ratio == pytest.approx(2.5 / 1.2) and check.disagrees and not check.updated
+    assert not check.saturated
+    lo, hi = est.current(feats)
+    assert lo == pytest.approx(1.0 / 1.4) and hi == pytest.approx(4.0 * 1.4)  # both bounds pushed out
+    good = est.update(_ramp(1.0, 1.5), used_range=(lo, hi), features=feats)
+    assert not good.disagrees and good.updated

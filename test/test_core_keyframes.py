@@ -10,8 +10,11 @@ from zipmvs_ros.errors import ConfigError, InputError
 from zipmvs_ros.core.frame import Frame
 from zipmvs_ros.core.keyframes import (
     KeyframeBuffer,
+    KeyframePacer,
     Reason,
+    TARGET_BASELINE,
     angle_score,
+    baseline_score,
     frustum_overlap,
     pair_scores,
     view_score,
@@ -248,3 +251,51 @@ class TestSelectSources:
         buf = KeyframeBuffer()
         with pytest.raises(ConfigError):
             buf.select_sources(_frame(np.eye(4), 1), n_src=0)
+
+
+class TestBufferSelection:
+    """Pose-distance choice: camera-centre distance near TARGET_BASELINE x depth, small rotation."""
+
+    def test_baseline_score_peaks_at_the_target_and_ends_at_the_band(self) -> None:
+        ref = _frame(np.eye(4), 1)
+        depth = 2.0
+        scores = {b: baseline_score(ref, _frame(_translated(b * depth), 2), depth) for b in (0.01, 0.04, 0.08, 0.16, 0.35)}
+        assert scores[0.01] == 0.0 and scores[0.35] == 0.0  # outside the band
+        assert scores[0.08] > scores[0.04] > 0 and scores[0.08] > scores[0.16] > 0
+        overlap = {b: frustum_overlap(ref, _frame(_translated(b * depth), 2), depth) for b in (0.04, 0.16)}
+        assert scores[0.04] / overlap[0.04] == pytest.approx(scores[0.16] / overlap[0.16])  # symmetric in log b
+        assert overlap[0.16] < overlap[0.04] < 1.0
+        assert baseline_score(ref, _frame(_yawed(40.0) @ _translated(0.16), 2), depth) == 0.0  # turned too far
+
+    def test_buffer_picks_the_keyframes_nearest_the_optimal_baseline(self) -> None:
+        """A slow sideways pan 2 m from a wall, keyframes every 4 cm: the MVSNet angle score wants 5 deg
+        (17 cm, the oldest keyframes) and the buffer wants 8 % of 2 m (16 cm, 4 keyframes back) first, then
+        the nearest ones, newest first on ties."""
+        depth = 2.0
+        buf = KeyframeBuffer(max_size=8, min_translation_ratio=0.01, initial_scene_depth=depth)
+        for i in range(8):
+            assert buf.add(_frame(_translated(-0.04 * (8 - i)), i + 1)).admitted
+        ref = _frame(_translated(0.0), 100)
+        got = buf.scored_sources(ref, n_src=4, selection="buffer")
+        back = [round(-k.world_T_cam[0, 3] / 0.04) for k, _ in got]
+        assert back[0] == round(TARGET_BASELINE * depth / 0.04)  # 4 keyframes back
+        assert set(back) == {3, 4, 5, 6} and all(s > 0 for _, s in got)
+        angle = [round(-k.world_T_cam[0, 3] / 0.04) for k in buf.select_sources(ref, n_src=4, selection="score")]
+        assert angle[0] >= 4 and 1 not in angle  # the angle score ignores the newest keyframes
+        with pytest.raises(ConfigError):
+            buf.select_sources(ref, n_src=2, selection="nearest")
+
+
+def test_pacer_raises_the_thresholds_while_keyframes_outrun_the_network() -> None:
+    pacer = KeyframePacer(max_scale=2.0, step=1.25)
+    assert pacer.admitted(0.0, float("nan")) == 1.0  # nothing known yet
+    scales = [pacer.admitted(0.2 * i, 0.6) for i in range(1, 6)]  # a keyframe every 0.2 s, 0.6 s per inference
+    assert scales[0] == pytest.approx(1.25) and scales[-1] == 2.0  # capped
+    assert pacer.admitted(2.0, 0.6) == pytest.approx(1.6)  # 1 s later: slower than the network, relaxes
+    buf = KeyframeBuffer(min_translation_ratio=0.05, initial_scene_depth=1.0)
+    buf.add(_frame(_translated(0.0), 1))
+    buf.threshold_scale = 2.0
+    assert not buf.add(_frame(_translated(0.08), 2)).admitted  # 8 % < 2 x 5 %
+    assert buf.add(_frame(_translated(0.11), 3)).admitted
+    with pytest.raises(ConfigError):
+        KeyframePacer(max_scale=0.5)

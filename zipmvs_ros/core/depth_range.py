@@ -6,9 +6,20 @@ Three modes:
 * ``"auto"`` (the node's default): the range of each inference comes from features of the
   reference keyframe triangulated with its sources and the known poses
   (:mod:`zipmvs_ros.core.range_from_features`, passed to :meth:`DepthRangeEstimator.current`);
-  it does not depend on the network. Without a triangulated range (textureless images, no
-  baseline) the range of the last maps is used as in ``"maps"``, and before any map the envelope
-  ``[depth_min, depth_max]``. Maps whose confidence collapsed are not used to narrow the range.
+  it does not depend on the network. Sparse features can miss part of the scene (a near table
+  under a textured far wall), so the near bound used is the lowest of this keyframe's, the last
+  ``history`` trusted triangulated ranges' and the last maps' confident low percentiles, but not
+  below ``median / max_near_ratio`` of this keyframe's points (the far bound already carries twice
+  the margin). A
+  triangulated range is **distrusted** (not used, and not remembered; :attr:`DepthRangeEstimator.note`
+  says why) when it comes from fewer than ``trust_min_points`` points or its low percentile lies
+  more than ``max_near_ratio`` times nearer than its median (a few outlier points would spread
+  the 48 hypotheses over a useless near range); the union of the recent ranges is used instead, or,
+  with none yet, the triangulated range with its near bound raised to ``median / max_near_ratio``.
+  Without a triangulated range (textureless images, no baseline) the range of the last maps is
+  used, and before any map the envelope ``[depth_min, depth_max]``. Maps whose confidence
+  collapsed are not used to narrow the range. The near margin of a triangulated range
+  (``p_low / (1 + margin)``) is a margin in inverse depth, where the hypotheses are spaced.
 * ``"maps"``: ``[depth_min, depth_max]`` is the outer envelope and the starting range; after each
   depth map, the ``low_percentile`` / ``high_percentile`` of its valid, confident depths
   (``confidence > min_confidence``, at least ``min_valid_pixels`` of them) are stored in a history of
@@ -28,6 +39,11 @@ map that does not saturate; with fewer than ``min_valid_pixels`` confident pixel
 pixel counts, since a range that misses the scene piles the depth up at a bound *and* removes the
 confidence). When fewer than ``collapse_fraction`` of the valid pixels are confident, the map history is dropped and both bounds are pushed out. A range narrower than
 ``min_ratio`` (``d_max / d_min``) is widened around its geometric centre.
+
+Mass *beyond* a bound does not pile up at it when the network puts the out-of-range part
+elsewhere, so a map is also checked against the triangulated median of its keyframe: a median
+more than ``map_disagreement`` times off (either way) marks the map ``disagrees``; it does not
+enter the history and both bounds are pushed out as after a saturated map.
 
 The median of the last map's valid depths is also kept (:attr:`DepthRangeEstimator.scene_depth`):
 the keyframe buffer uses it to measure translation relative to the scene.
@@ -68,6 +84,9 @@ class DepthRangeConfig:
         saturation_band: relative distance to a bound that counts as "at the bound", in (0, 0.5).
         saturation_fraction: share of confident pixels at a bound that saturates it, in (0, 1).
         collapse_fraction: below this share of confident valid pixels a map has collapsed, in [0, 1).
+        trust_min_points: fewest triangulated points of a trusted range (>= 1).
+        max_near_ratio: largest median / low-percentile ratio of a trusted range (> 1).
+        map_disagreement: largest factor between a map's median and the triangulated median (> 1).
     """
 
     mode: str = FIXED
@@ -83,6 +102,9 @@ class DepthRangeConfig:
     saturation_band: float = 0.02
     saturation_fraction: float = 0.1
     collapse_fraction: float = 0.02
+    trust_min_points: int = 40
+    max_near_ratio: float = 6.0
+    map_disagreement: float = 1.6
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -112,6 +134,12 @@ class DepthRangeConfig:
             raise ConfigError(f"saturation_fraction must be in (0, 1), got {self.saturation_fraction}")
         if not 0.0 <= self.collapse_fraction < 1.0:
             raise ConfigError(f"collapse_fraction must be in [0, 1), got {self.collapse_fraction}")
+        if self.trust_min_points < 1:
+            raise ConfigError(f"trust_min_points must be >= 1, got {self.trust_min_points}")
+        for name in ("max_near_ratio", "map_disagreement"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 1.0):
+                raise ConfigError(f"{name} must be > 1, got {value}")
         if self.min_ratio > self.depth_max / self.depth_min:
             raise ConfigError(
                 f"min_ratio {self.min_ratio} is wider than the envelope depth_max / depth_min = "
@@ -132,6 +160,8 @@ class MapCheck:
         collapsed: ``confident_fraction`` is below ``collapse_fraction``.
         saturation_fraction: the configured threshold of ``near_fraction`` / ``far_fraction``.
         confident_only: the fractions count confident pixels only (else every valid pixel).
+        median_ratio: the map's median / the triangulated median of its keyframe (NaN: not known).
+        map_disagreement: the configured limit of ``median_ratio`` (either way).
     """
 
     updated: bool
@@ -141,6 +171,15 @@ class MapCheck:
     collapsed: bool
     saturation_fraction: float
     confident_only: bool = True
+    median_ratio: float = float("nan")
+    map_disagreement: float = math.inf
+
+    @property
+    def disagrees(self) -> bool:
+        """The map's median is far from the triangulated one: part of the scene is outside the range
+        (or the map is wrong) even if nothing piles up at a bound."""
+        r = self.median_ratio
+        return bool(math.isfinite(r) and (r > self.map_disagreement or r * self.map_disagreement < 1.0))
 
     @property
     def saturated_near(self) -> bool:
@@ -166,7 +205,10 @@ class DepthRangeEstimator:
         self._scene_depth: float | None = None
         self._push_near = 1.0
         self._push_far = 1.0
+        self._trusted: deque[tuple[float, float]] = deque(maxlen=config.history)
         self.updates = 0
+        self.note = ""  # why the last triangulated range was distrusted ("" when it was used)
+        self.distrusted = 0
 
     @property
     def scene_depth(self) -> float | None:
@@ -179,6 +221,8 @@ class DepthRangeEstimator:
         self._highs.clear()
         self._scene_depth = None
         self._push_near = self._push_far = 1.0
+        self._trusted.clear()
+        self.note = ""
 
     def current(self, features: FeatureRange | None = None) -> tuple[float, float]:
         """(d_min, d_max) for the next inference.
@@ -189,8 +233,21 @@ class DepthRangeEstimator:
         cfg = self.config
         if cfg.mode == FIXED:
             return cfg.depth_min, cfg.depth_max
+        self.note = ""
         if cfg.mode == AUTO and features is not None:
-            lo, hi = features.depth_min, features.depth_max
+            self.note = self.distrust(features)
+            if self.note:
+                self.distrusted += 1
+            else:
+                self._trusted.append((features.depth_min, features.depth_max))
+            ranges = list(self._trusted) + self._map_ranges()
+            if self.note and ranges:  # the recent ranges instead
+                lo, hi = min(r[0] for r in ranges), max(r[1] for r in ranges)
+            elif self.note:  # distrusted and nothing else known: drop the outlying near tail
+                lo, hi = max(features.depth_min, features.median / cfg.max_near_ratio), features.depth_max
+            else:  # this range, its near bound lowered to the recent ones' (never below median / max_near_ratio)
+                lo = max(min(r[0] for r in ranges), features.median / cfg.max_near_ratio)
+                lo, hi = min(lo, features.depth_min), features.depth_max
         elif self._lows:
             lo = min(self._lows) * (1.0 - cfg.margin)
             hi = max(self._highs) * (1.0 + cfg.margin)
@@ -201,6 +258,22 @@ class DepthRangeEstimator:
         if hi < lo * cfg.min_ratio:
             lo, hi = self._widen(lo, hi)
         return float(lo), float(hi)
+    def distrust(self, features: FeatureRange) -> str:
+        """Why a triangulated range should not be used ("" when it can be)."""
+        cfg = self.config
+        if features.points < cfg.trust_min_points:
+            return f"only {features.points} triangulated points (< {cfg.trust_min_points})"
+        low = features.low if math.isfinite(features.low) else features.depth_min
+        if features.median > low * cfg.max_near_ratio:
+            return (f"near points at {low:.3g} m are {features.median / low:.1f}x nearer than their median "
+                    f"{features.median:.3g} m (> {cfg.max_near_ratio:g}: outliers)")
+        return ""
+
+    def _map_ranges(self) -> list[tuple[float, float]]:
+        """The last maps' confident percentiles, without the margin (with it, maps that reach a bound
+        would ratchet the range out at every keyframe; the saturation push does that job)."""
+        return list(zip(self._lows, self._highs))
+
     def _widen(self, lo: float, hi: float) -> tuple[float, float]:
         """Widen [lo, hi] to ratio min_ratio around its geometric centre, shifted into the envelope."""
         cfg = self.config
@@ -214,13 +287,14 @@ class DepthRangeEstimator:
         return lo, hi
 
     def update(self, depth_hw: np.ndarray, confidence_hw: np.ndarray | None = None,
-               used_range: tuple[float, float] | None = None) -> MapCheck:
+               used_range: tuple[float, float] | None = None, features: FeatureRange | None = None) -> MapCheck:
         """Take a new depth map into account.
 
         Args:
             depth_hw: (H, W) z-depth; NaN, Inf and values <= 0 are invalid.
             confidence_hw: (H, W) in [0, 1] or None (every valid pixel counts).
             used_range: the (d_min, d_max) the map was estimated with, for the saturation check.
+            features: the triangulated range of the map's keyframe, for the median check.
 
         Returns:
             :class:`MapCheck`; ``updated`` when the map had enough valid pixels for the history.
@@ -238,8 +312,13 @@ class DepthRangeEstimator:
             valid &= np.nan_to_num(conf, nan=0.0) > self.config.min_confidence
         values = depth[valid]
         check = self._check(values, all_valid, used_range)
+        if features is not None and features.median > 0:
+            counted = values if values.size >= self.config.min_valid_pixels else all_valid
+            if counted.size:
+                check = dataclasses.replace(check, median_ratio=float(np.median(counted)) / features.median,
+                                            map_disagreement=self.config.map_disagreement)
         self._push(check)
-        if values.size < self.config.min_valid_pixels or check.collapsed:
+        if values.size < self.config.min_valid_pixels or check.collapsed or check.disagrees:
             return check
         lo, med, hi = np.percentile(values, [self.config.low_percentile, 50.0, self.config.high_percentile])
         self._lows.append(float(lo))
@@ -269,8 +348,8 @@ class DepthRangeEstimator:
             return
         step = 1.0 + 2.0 * self.config.margin
         limit = self.config.depth_max / self.config.depth_min
-        near = check.saturated_near or check.collapsed
-        far = check.saturated_far or check.collapsed
+        near = check.saturated_near or check.collapsed or check.disagrees
+        far = check.saturated_far or check.collapsed or check.disagrees
         self._push_near = min(limit, self._push_near * step) if near else max(1.0, math.sqrt(self._push_near))
         self._push_far = min(limit, self._push_far * step) if far else max(1.0, math.sqrt(self._push_far))
         if check.collapsed:

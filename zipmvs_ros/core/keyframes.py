@@ -143,6 +143,68 @@ def pair_scores(
     return out
 
 
+#: Pose-distance source choice (:func:`baseline_score`): preferred camera-centre distance as a share
+#: of the scene depth, its accepted band, the log-width of the preference and the largest rotation.
+TARGET_BASELINE = 0.08
+BASELINE_BAND = (0.02, 0.3)
+BASELINE_LOG_SIGMA = 0.7
+MAX_ROTATION_DEG = 30.0
+SELECTIONS = ("buffer", "score")
+
+
+def baseline_score(ref: Frame, src: Frame, depth: float, grid_hw: tuple[int, int] = (12, 16)) -> float:
+    """Pose-distance score of ``src`` as a source for ``ref`` (a keyframe buffer's choice, no angles).
+
+    ``b`` = camera-centre distance / ``depth``; 0 outside :data:`BASELINE_BAND` or when the relative
+    rotation exceeds :data:`MAX_ROTATION_DEG`, else frustum overlap at ``depth`` x
+    ``exp(-0.5 (ln(b / TARGET_BASELINE) / BASELINE_LOG_SIGMA)^2)`` x ``exp(-0.5 (rotation / MAX_ROTATION_DEG)^2)``.
+    The preferred baseline is the one the offline tools use on 7-Scenes (``data/sevenscenes.py``),
+    where the network was validated. In [0, 1].
+    """
+    d = _check_depth(depth)
+    b = float(np.linalg.norm(ref.world_T_cam[:3, 3] - src.world_T_cam[:3, 3])) / d
+    rot = rotation_angle_deg(ref.world_T_cam[:3, :3].T @ src.world_T_cam[:3, :3])
+    if not BASELINE_BAND[0] <= b <= BASELINE_BAND[1] or rot > MAX_ROTATION_DEG:
+        return 0.0
+    overlap = frustum_overlap(ref, src, d, grid_hw)
+    return float(overlap * np.exp(-0.5 * (np.log(b / TARGET_BASELINE) / BASELINE_LOG_SIGMA) ** 2)
+                 * np.exp(-0.5 * (rot / MAX_ROTATION_DEG) ** 2))
+
+
+class KeyframePacer:
+    """Keyframe rate matched to the inference rate when the network is the bottleneck.
+
+    Called at every admitted keyframe with its arrival time and the median inference time: while
+    keyframes come faster than one inference, the admission thresholds' scale grows by ``step``
+    (at most ``max_scale``); while they come slower it shrinks back towards 1. Keyframes that the
+    newest-wins worker would drop unprocessed are then not made; ``max_scale`` keeps them close
+    enough to serve as sources (the buffer's optimal baseline is 8 % of the scene depth) and any
+    motion past the scaled threshold still makes one, so new views stay covered.
+    """
+
+    def __init__(self, max_scale: float = 2.0, step: float = 1.25) -> None:
+        if not (np.isfinite(max_scale) and max_scale >= 1.0) or not step > 1.0:
+            raise ConfigError(f"need max_scale >= 1 and step > 1, got {max_scale}, {step}")
+        self.max_scale = float(max_scale)
+        self.step = float(step)
+        self.scale = 1.0
+        self._last_s: float | None = None
+
+    def admitted(self, now_s: float, inference_s: float) -> float:
+        """Record a keyframe admitted at ``now_s`` (monotonic s); returns the new threshold scale."""
+        if self._last_s is not None and np.isfinite(inference_s):
+            if now_s - self._last_s < inference_s:
+                self.scale = min(self.max_scale, self.scale * self.step)
+            else:
+                self.scale = max(1.0, self.scale / self.step)
+        self._last_s = now_s
+        return self.scale
+
+    def reset(self) -> None:
+        self.scale = 1.0
+        self._last_s = None
+
+
 class Reason(enum.Enum):
     """Why :meth:`KeyframeBuffer.add` admitted or rejected a frame."""
 
@@ -220,6 +282,7 @@ class KeyframeBuffer:
         self._scene_depth = _check_depth(initial_scene_depth)
         self._frames: list[Frame] = []
         self.resets = 0
+        self.threshold_scale = 1.0  # both admission thresholds are multiplied by this (KeyframePacer)
 
     def __len__(self) -> int:
         return len(self._frames)
@@ -276,9 +339,9 @@ class KeyframeBuffer:
         if any(k.stamp_ns == frame.stamp_ns for k in self._frames):
             return Admission(False, Reason.DUPLICATE_STAMP)
         trans, rot = self.motion(last, frame)
-        if trans > self.min_translation_ratio:
+        if trans > self.min_translation_ratio * self.threshold_scale:
             reason = Reason.TRANSLATION
-        elif rot > self.min_rotation_deg:
+        elif rot > self.min_rotation_deg * self.threshold_scale:
             reason = Reason.ROTATION
         else:
             return Admission(False, Reason.TOO_CLOSE, trans, rot)
@@ -300,26 +363,35 @@ class KeyframeBuffer:
         return self._frames.pop(victim)
 
     def select_sources(self, ref: Frame, n_src: int, min_score: float = 1e-3,
-                       depth: float | None = None, grid_hw: tuple[int, int] = (12, 16)) -> list[Frame]:
+                       depth: float | None = None, grid_hw: tuple[int, int] = (12, 16),
+                       selection: str = "score") -> list[Frame]:
         """Best source keyframes for ``ref``, best first.
 
         Args:
             ref: reference frame (a keyframe or the current frame); keyframes with its stamp are skipped.
             n_src: most sources returned (>= 1).
-            min_score: candidates with a :func:`view_score` at or below this are dropped.
+            min_score: candidates scoring at or below this are dropped.
             depth: scene depth to score at (default: the buffer's estimate).
-            grid_hw: reference pixel grid of :func:`view_score`.
+            grid_hw: reference pixel grid of the scores.
+            selection: "score" (:func:`view_score`, MVSNet's triangulation angle) or "buffer"
+                (:func:`baseline_score`, pose distance around an optimal baseline).
 
         Returns:
             Up to ``n_src`` keyframes, sorted by decreasing score (ties: newer first). Fewer (even none)
             when not enough keyframes see the reference view with a useful baseline.
         """
+        return [k for k, _ in self.scored_sources(ref, n_src, min_score, depth, grid_hw, selection)]
+
+    def scored_sources(self, ref: Frame, n_src: int, min_score: float = 1e-3, depth: float | None = None,
+                       grid_hw: tuple[int, int] = (12, 16), selection: str = "score") -> list[tuple[Frame, float]]:
+        """:meth:`select_sources` with each source's score: (keyframe, score) pairs, best first."""
         if n_src < 1:
             raise ConfigError(f"n_src must be >= 1, got {n_src}")
+        if selection not in SELECTIONS:
+            raise ConfigError(f"selection must be one of {SELECTIONS}, got {selection!r}")
         d = self._scene_depth if depth is None else _check_depth(depth)
-        scored = [
-            (view_score(ref, k, d, grid_hw), k.stamp_ns, k) for k in self._frames if k.stamp_ns != ref.stamp_ns
-        ]
+        score = baseline_score if selection == "buffer" else view_score
+        scored = [(score(ref, k, d, grid_hw), k.stamp_ns, k) for k in self._frames if k.stamp_ns != ref.stamp_ns]
         scored = [s for s in scored if s[0] > min_score]
         scored.sort(key=lambda s: (-s[0], -s[1]))
-        return [s[2] for s in scored[:n_src]]
+        return [(s[2], s[0]) for s in scored[:n_src]]

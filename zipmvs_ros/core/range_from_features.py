@@ -91,12 +91,15 @@ class FeatureRange:
         depth_min, depth_max: the range (percentiles with the margin), scene units.
         median: median depth of the counted points (the scene depth).
         points: number of counted points.
+        low, high: the percentiles before the margin (NaN when not known).
     """
 
     depth_min: float
     depth_max: float
     median: float
     points: int
+    low: float = float("nan")
+    high: float = float("nan")
 
 
 @dataclass
@@ -213,7 +216,7 @@ def range_from_depths(depths: np.ndarray, config: FeatureRangeConfig) -> Feature
         return None
     lo, med, hi = np.percentile(d, [config.low_percentile, 50.0, config.high_percentile])
     return FeatureRange(float(lo / (1.0 + config.margin)), float(hi * (1.0 + 2.0 * config.margin)), float(med),
-                        int(d.size))
+                        int(d.size), float(lo), float(hi))
 
 
 class FeatureCache:

@@ -54,7 +54,7 @@ from zipmvs_ros.core.frame import Frame
 from zipmvs_ros.core.frame_sync import FrameSync, ImageEvent
 from zipmvs_ros.core.fusion import DepthView, fuse_view
 from zipmvs_ros.core.heap import retain_freed_memory
-from zipmvs_ros.core.keyframes import KeyframeBuffer, Reason, view_score
+from zipmvs_ros.core.keyframes import KeyframeBuffer, KeyframePacer, Reason, view_score
 from zipmvs_ros.core.poses import AddResult, camera_pose
 from zipmvs_ros.core.rectify import CameraModel, UndistorterCache
 from zipmvs_ros.core.voxel_map import VoxelMap
@@ -113,9 +113,10 @@ INPUT_COUNTERS = (
     "dropped_bad_image", "dropped_size_mismatch", "dropped_no_pose", "dropped_pending_overflow",
     "dropped_duplicate", "dropped_decode_error", "rejected_camera_info", "rejected_pose", "time_resets",
     "posed_frames", "keyframes_without_sources", "feature_ranges", "callback_errors", "silent_windows",
+    "images_held_for_camera_info",
 )
 WORKER_COUNTERS = ("depth_published", "inference_failed", "memory_over_budget", "depth_saturated",
-                   "confidence_collapsed", "points_empty")
+                   "confidence_collapsed", "points_empty", "ranges_distrusted", "maps_off_median")
 
 
 def set_passive_openmp() -> None:
@@ -170,6 +171,8 @@ class ZipMVSBase:
         self._last_output_s = float("-inf")
         self._last_range: tuple[float, float, str] = (cfg.depth_range.depth_min, cfg.depth_range.depth_max,
                                                       "parameters")
+        self._range_note = ""
+        self._stream_hw: tuple[int, int] | None = None
         self._reset_state()
 
     def _reset_state(self) -> None:
@@ -180,6 +183,7 @@ class ZipMVSBase:
                                          initial_scene_depth=float(np.sqrt(cfg.depth_range.depth_min
                                                                            * cfg.depth_range.depth_max)),
                                          eviction=cfg.eviction)
+        self._pacer = KeyframePacer(cfg.pace_max_scale)
         self._features = FeatureCache(cfg.features, max_frames=cfg.keyframes_max_size + 2)
         self._feature_depth: float | None = None
         with self._range_lock:
@@ -191,6 +195,7 @@ class ZipMVSBase:
         self._best_source_score = float("nan")
         self._saturation = ""
         self._busy_since: float | None = None
+        self._early: tuple[object, Callable[[object], None]] | None = None  # image that came before CameraInfo
 
     def _configure(self) -> None:
         """Load the weights, check the memory plan, create the publishers."""
@@ -301,6 +306,9 @@ class ZipMVSBase:
             self.get_logger().warning(f"CameraInfo dropped: {err}", throttle_duration_sec=self._throttle_s)
             return
         self._camera = model
+        early, self._early = self._early, None
+        if early is not None:  # the image that came before the first CameraInfo (often frame 0)
+            early[1](early[0])
 
     def _on_pose(self, msg: PoseStamped | PoseWithCovarianceStamped | Odometry) -> None:
         self._in.inc("poses")
@@ -327,7 +335,7 @@ class ZipMVSBase:
     def _on_image(self, msg: Image) -> None:
         arrival = time.monotonic()
         self._in.inc("images")
-        if not self._has_camera_info():
+        if not self._has_camera_info(msg, self._on_image):
             return
         try:
             rgb = image_to_rgb(msg, self.config.mono16_max)
@@ -344,7 +352,7 @@ class ZipMVSBase:
     def _on_compressed(self, msg: CompressedImage) -> None:
         arrival = time.monotonic()
         self._in.inc("images")
-        if not self._has_camera_info():
+        if not self._has_camera_info(msg, self._on_compressed):
             return
         try:
             rgb = decode_rgb(msg.data, msg.format)
@@ -354,12 +362,20 @@ class ZipMVSBase:
             return
         self._accept(rgb, stamp_to_ns(msg.header.stamp), msg.header.frame_id, arrival)
 
-    def _has_camera_info(self) -> bool:
+    def _has_camera_info(self, msg: object, handler: Callable[[object], None]) -> bool:
+        """True once a CameraInfo is known. Before, the newest image is held (and handled when the
+        first CameraInfo comes: a camera driver may publish frame 0 before its CameraInfo); an image
+        it replaces is dropped with a warning."""
         if self._camera is not None:
             return True
-        self._in.inc("dropped_no_camera_info")
-        self.get_logger().warning("image dropped: no valid CameraInfo received yet on "
-                                  f"{self.resolve_topic_name('camera_info')}", throttle_duration_sec=self._throttle_s)
+        if self._early is None:
+            self._in.inc("images_held_for_camera_info")
+        else:
+            self._in.inc("dropped_no_camera_info")
+            self.get_logger().warning("image dropped: no valid CameraInfo received yet on "
+                                      f"{self.resolve_topic_name('camera_info')}",
+                                      throttle_duration_sec=self._throttle_s)
+        self._early = (msg, handler)
         return False
 
     def _accept(self, rgb: np.ndarray, stamp_ns: int, frame_id: str, arrival: float) -> None:
@@ -433,10 +449,16 @@ class ZipMVSBase:
             return
         self._motion = (float("nan"), float("nan"))
         self._in.inc("keyframes")
-        sources = self._keyframes.select_sources(frame, cfg.n_views - 1, cfg.min_score)
-        features = self._triangulate(frame, sources) if cfg.depth_range.mode == "auto" else None
-        if features is not None and not sources:  # scored at a wrong scene depth before: score again
-            sources = self._keyframes.select_sources(frame, cfg.n_views - 1, cfg.min_score)
+        self._keyframes.threshold_scale = self._pacer.admitted(arrival_s, self._inference_s.percentile(50))
+        scored = self._keyframes.scored_sources(frame, cfg.n_views - 1, cfg.min_score, selection=cfg.selection)
+        features = self._triangulate(frame, [k for k, _ in scored]) if cfg.depth_range.mode == "auto" else None
+        if features is not None and not scored:  # scored at a wrong scene depth before: score again
+            scored = self._keyframes.scored_sources(frame, cfg.n_views - 1, cfg.min_score, selection=cfg.selection)
+        sources = [k for k, _ in scored]
+        self.get_logger().debug(
+            f"keyframe {stamp_ns}: {cfg.selection} sources " + ", ".join(
+                f"{(stamp_ns - k.stamp_ns) / 1e9:.2f} s back (score {score:.3g})" for k, score in scored)
+            + f" at scene depth {self._keyframes.scene_depth:.3g} m")
         if len(sources) < cfg.min_sources:
             self._in.inc("keyframes_without_sources")
             others = [k for k in self._keyframes.keyframes if k.stamp_ns != stamp_ns]
@@ -447,8 +469,10 @@ class ZipMVSBase:
         if self._worker is not None and self._worker.submit(Job(frame, sources, self._world_frame, arrival_s,
                                                                 features)):
             stats = self._worker.stats()
+            median = self._inference_s.percentile(50)
+            took = f"median {median:.2g} s" if np.isfinite(median) else "the first one is still running"
             self.get_logger().warning(
-                f"inference (median {self._inference_s.percentile(50):.2g} s) is slower than keyframes arrive: "
+                f"inference ({took}) is slower than keyframes arrive: "
                 f"an older keyframe was dropped (newest wins; {stats.dropped} of {stats.submitted} dropped so far)",
                 throttle_duration_sec=self._throttle_s)
 
@@ -482,14 +506,21 @@ class ZipMVSBase:
             return
         with self._range_lock:
             d_min, d_max = self._depth_range.current(job.features)
-        self._last_range = (d_min, d_max, "features" if job.features is not None else cfg.depth_range.mode)
+            note = self._depth_range.note
+        origin = "features" if job.features is not None else cfg.depth_range.mode
+        self._last_range = (d_min, d_max, "recent ranges (features distrusted)" if note else origin)
+        if note:
+            self._out.inc("ranges_distrusted")
+            self._range_note = note
+            self.get_logger().warning(f"triangulated depth range distrusted: {note}; using {d_min:.3g}..{d_max:.3g} m",
+                                      throttle_duration_sec=self._throttle_s)
         self._busy_since = time.monotonic()
         try:
             result = estimator.estimate(job.ref, job.sources, d_min, d_max)
         finally:
             self._busy_since = None
         with self._range_lock:
-            check = self._depth_range.update(result.depth, result.confidence, (d_min, d_max))
+            check = self._depth_range.update(result.depth, result.confidence, (d_min, d_max), job.features)
         if self._stopping.is_set() or not self.context.ok():
             return
         self._report_map(check, d_min, d_max)
@@ -502,6 +533,10 @@ class ZipMVSBase:
         conf = np.clip(np.nan_to_num(result.confidence, nan=0.0), 0.0, 1.0)
         self._pub_conf.publish(array_to_image(conf, "32FC1", stamp, frame_id))
         self._inference_s.add(result.runtime_s)
+        if self._stream_hw != ref.hw or self._last_hw != result.hw:
+            self.get_logger().info(f"stream of {ref.hw[0]}x{ref.hw[1]} images runs at {result.hw[0]}x{result.hw[1]} "
+                                   f"({len(job.sources) + 1} views, {result.runtime_s:.2g} s for the first map)")
+            self._stream_hw = ref.hw
         self._last_hw = result.hw
         if result.peak_mb is not None:
             self._peak_mb = result.peak_mb if not np.isfinite(self._peak_mb) else max(self._peak_mb, result.peak_mb)
@@ -536,6 +571,13 @@ class ZipMVSBase:
             advice = (f"the scene reaches beyond it: {'raise depth.max' if far else 'lower depth.min'} or use "
                       "depth.mode auto" if mode == "fixed" else "that bound moves out for the next maps")
             self.get_logger().warning(f"depth saturated: {self._saturation}; {advice}",
+                                      throttle_duration_sec=self._throttle_s)
+        if check.disagrees:
+            self._out.inc("maps_off_median")
+            self._range_note = (f"map median {check.median_ratio:.2f}x the triangulated median (limit "
+                                f"{check.map_disagreement:g}x): part of the scene may lie outside "
+                                f"{d_min:.4g}..{d_max:.4g} m; the next ranges are widened")
+            self.get_logger().warning(f"depth map off the triangulated range: {self._range_note}",
                                       throttle_duration_sec=self._throttle_s)
         if check.collapsed:
             self._out.inc("confidence_collapsed")
@@ -625,8 +667,10 @@ class ZipMVSBase:
             "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", ""),
             "depth_range_m": f"{d_min:.4g}..{d_max:.4g}",
             "depth_range_source": origin,
+            "depth_range_note": self._range_note or "none",
             "scene_depth_m": self._keyframes.scene_depth,
             "keyframes_held": len(self._keyframes),
+            "keyframe_threshold_scale": self._keyframes.threshold_scale,
             "jobs_submitted": stats.submitted,
             "dropped_newest_wins": stats.dropped,
             "jobs_processed": stats.processed,
@@ -643,7 +687,8 @@ class ZipMVSBase:
             values = self.diagnostics_values()
             counts = {k: int(v) for k, v in values.items() if k.startswith("dropped") or k.endswith("failed")
                       or k.startswith("rejected") or k in ("depth_saturated", "confidence_collapsed",
-                                                            "points_empty", "silent_windows")}
+                                                            "points_empty", "silent_windows", "ranges_distrusted",
+                                                            "maps_off_median")}
             grown = sorted(k for k, v in counts.items() if v > self._last_snapshot.get(k, 0))
             self._last_snapshot = counts
             level, message = DiagnosticStatus.OK, "running"

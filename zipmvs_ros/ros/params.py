@@ -70,11 +70,16 @@ SPECS: tuple[ParamSpec, ...] = (
     ParamSpec("keyframes.min_rotation_deg", 5.0, "rotation (deg) that makes a new keyframe", low=1e-6, high=180.0),
     ParamSpec("keyframes.eviction", "oldest", "which keyframe goes when the buffer is full",
               choices=("oldest", "redundant")),
+    ParamSpec("keyframes.pace_max_scale", 2.0, "while keyframes come faster than one inference, the "
+              "keyframe thresholds grow up to this factor (1.0: off)", low=1.0, high=10.0),
     ParamSpec("views.n_views", 5, "views per inference: the reference keyframe and up to n_views - 1 "
               "sources", low=2, high=16),
     ParamSpec("views.min_sources", 1, "keyframes with fewer selected sources are skipped", low=1, high=15),
     ParamSpec("views.min_score", 1e-3, "sources with a view score at or below this are not used",
               low=0.0, high=1.0),
+    ParamSpec("views.selection", "buffer", "source choice: buffer (pose distance around an optimal baseline "
+              "relative to the scene depth, small rotation) or score (MVSNet's triangulation-angle score)",
+              choices=("buffer", "score")),
     ParamSpec("image.transport", "raw", "raw: sensor_msgs/Image on `image`; compressed: "
               "sensor_msgs/CompressedImage (jpeg/png) on `<image>/compressed`, as image_transport names it",
               choices=("raw", "compressed")),
@@ -159,9 +164,11 @@ class NodeConfig:
     min_translation_ratio: float
     min_rotation_deg: float
     eviction: str
+    pace_max_scale: float
     n_views: int
     min_sources: int
     min_score: float
+    selection: str
     depth_range: DepthRangeConfig
     features: FeatureRangeConfig
     weights: str | None
@@ -307,9 +314,11 @@ def config_from_values(values: Mapping[str, Any]) -> NodeConfig:
         min_translation_ratio=v["keyframes.min_translation_ratio"],
         min_rotation_deg=v["keyframes.min_rotation_deg"],
         eviction=v["keyframes.eviction"],
+        pace_max_scale=v["keyframes.pace_max_scale"],
         n_views=v["views.n_views"],
         min_sources=v["views.min_sources"],
         min_score=v["views.min_score"],
+        selection=v["views.selection"],
         depth_range=depth_range,
         features=features,
         weights=v["model.weights"] or None,

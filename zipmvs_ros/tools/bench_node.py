@@ -38,6 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
+from zipmvs_ros.errors import ZipMVSError
 from zipmvs_ros.tools.cli_common import parse_size, setup_logging
 from zipmvs_ros.core.heap import retain_freed_memory
 
@@ -94,6 +95,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--once", action="store_true",
                    help="play the bag once (not looped) and stop after the node's last inference")
     p.add_argument("--no-offline", action="store_true", help="with --gt: skip the offline network")
+    p.add_argument("--offline-sources", choices=("both", "past"), default="both",
+                   help="with --gt: the offline network's sources come from frames before and after the "
+                        "reference (both) or only before it (past, what a live node can have)")
     p.add_argument("--offline-cache", type=Path, default=None, metavar="JSON",
                    help="with --gt: offline scores kept here between runs (same weights)")
     p.add_argument("--drain-timeout", type=float, default=60.0,
@@ -305,7 +309,7 @@ def run(args: argparse.Namespace) -> BenchReport:
 
         n_views = _param_value(args, "views.n_views", 5)
         gt = score_maps(maps, args.bag, args.gt, offline=not args.no_offline, n_views=int(n_views),
-                        cache=args.offline_cache)
+                        cache=args.offline_cache, sources=args.offline_sources)
         report.gt_summary = gt.summary()
         report.gt_frames = [asdict(f) | {"meets_target": f.meets_target} for f in gt.frames]
         LOG.info("%s", format_gt_report(gt))
@@ -376,7 +380,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         report = run(args)
-    except (RuntimeError, OSError) as err:
+    except (RuntimeError, OSError, ZipMVSError) as err:
         print(f"zipmvs-bench-node: error: {err}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:

@@ -10,7 +10,9 @@ map (keyed by its stamp) finds its 7-Scenes frame. Per map:
 * **offline**: the same network (:class:`core.pipeline.DepthEstimator`, same weights, the map's
   size, same view count) on the same reference with the recorded range (the GT's robust range
   widened by :data:`data.sevenscenes.RANGE_MARGIN`, as ``zipmvs-eval``) and the best sources
-  among the bag's frames, before and after it (``zipmvs-eval``'s choice by baseline and overlap).
+  among the bag's frames (``zipmvs-eval``'s choice by baseline and overlap): before and after the
+  reference (``sources="both"``, what an offline tool can use) or only before it (``"past"``,
+  what a live node can have).
 * **meets target**: node within 2 % at least the offline one minus ``TARGET_POINTS`` and node abs
   rel at most ``1 + TARGET_ABS_REL`` times the offline one.
 """
@@ -103,7 +105,8 @@ def score_map(depth_hw: np.ndarray, gt_HW: np.ndarray) -> dict[str, float]:
 
 def score_maps(maps: Mapping[int, np.ndarray], bag: Path, gt_root: Path | None = None,
                offline: bool = True, n_views: int = 5, device: str = "cpu",
-               weights: str | None = None, cache: Path | None = None, cpu_kernels: bool = True) -> GTReport:
+               weights: str | None = None, cache: Path | None = None, cpu_kernels: bool = True,
+               sources: str = "both") -> GTReport:
     """Score the node's maps ({stamp_ns: (h, w) depth}) of a 7-Scenes bag (see the module docstring).
 
     Args:
@@ -112,12 +115,15 @@ def score_maps(maps: Mapping[int, np.ndarray], bag: Path, gt_root: Path | None =
         n_views: views of the offline network (reference + sources).
         cache: JSON file of offline scores by (frame, size, views): read, extended and written
             back, so repeated benchmarks with the same weights run the offline network once per frame.
+        sources: "both" or "past": where the offline network's sources may come from.
         cpu_kernels: let the offline network use the fused CPU kernels (same results, faster;
             compiled on first use).
     """
     import json
     from zipmvs_ros.data.sevenscenes import load_view_set, open_sequence
 
+    if sources not in ("both", "past"):
+        raise InputError(f"sources must be 'both' or 'past', got {sources!r}")
     info_root, positions = bag_positions(bag)
     seq = open_sequence(gt_root or info_root)
     allowed = set(positions.values())
@@ -133,14 +139,20 @@ def score_maps(maps: Mapping[int, np.ndarray], bag: Path, gt_root: Path | None =
         depth = maps[stamp]
         hw = (int(depth.shape[0]), int(depth.shape[1]))
         score = FrameScore(pos, seq.numbers[pos], hw, score_map(depth, seq.depth(pos)))
-        key = f"{seq.numbers[pos]}:{hw[0]}x{hw[1]}:{n_views}:{weights or 'shipped'}"
+        key = f"{seq.numbers[pos]}:{hw[0]}x{hw[1]}:{n_views}:{weights or 'shipped'}:{sources}"
         if offline and key in cached:
             hit = cached[key]
             score.offline = dict(hit["offline"])  # type: ignore[arg-type]
             score.offline_sources = list(hit["sources"])  # type: ignore[arg-type]
             score.offline_range = tuple(hit["range"])  # type: ignore[assignment]
         elif offline:
-            view_set = load_view_set(seq, pos, n_views, allowed=allowed)
+            usable = allowed if sources == "both" else {p for p in allowed if p < pos}
+            try:
+                view_set = load_view_set(seq, pos, n_views, allowed=usable)
+            except InputError as err:  # e.g. the first frames have no earlier sources
+                LOG.info("frame %06d: no offline score (%s)", score.number, err)
+                frames.append(score)
+                continue
             est = estimators.get(hw)
             if est is None:
                 from zipmvs_ros.core.pipeline import DepthEstimator
