@@ -177,6 +177,7 @@ def test_auto_near_bound_is_the_lowest_of_the_recent_trusted_ranges() -> None:
 @pytest.mark.parametrize("features, says", [
     (_features(0.5, 8.0, median=2.0, points=12), "only 12 triangulated points (< 40)"),
     (FeatureRange(0.1, 9.0, 2.2, 200, 0.156, 4.5), "14.1x nearer than their median 2.2 m"),
+    (FeatureRange(0.2, 0.9, 0.32, 309, 0.3, 0.45, 0.01), "baseline 1 cm is 3.1 % of the triangulated median 0.32 m"),
 ])
 def test_distrusted_triangulation_falls_back_to_recent_ranges(features: FeatureRange, says: str) -> None:
     """Too few points, or a near tail far in front of the median (the issue's 0.156 m near bound with the
@@ -191,7 +192,8 @@ def test_distrusted_triangulation_falls_back_to_recent_ranges(features: FeatureR
     alone = DepthRangeEstimator(cfg)
     lo, hi = alone.current(features)
     assert lo == pytest.approx(max(features.depth_min, features.median / cfg.max_near_ratio))
-    assert hi == pytest.approx(features.depth_max) and alone.note
+    assert hi == pytest.approx(features.depth_max) and alone.note and alone.guessed
+    assert not est.guessed
 
 
 def test_map_far_from_the_triangulated_median_is_flagged_and_widens_the_next_range() -> None:

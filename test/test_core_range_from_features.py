@@ -38,6 +38,11 @@ def test_triangulated_range_brackets_the_scene(bag_frames: dict, name: str) -> N
         assert r.depth_min < p10 and r.depth_max > p90
         assert r.depth_max / r.depth_min < 20.0  # far narrower than a blind 0.1..1000 m
         assert abs(r.median - p50) < 0.25 * p50
+    # The largest baseline of a source that gave points comes with the range (the trust check uses it).
+    cache = FeatureCache(FeatureRangeConfig())
+    r = cache.depth_range(frames[1], [frames[0], frames[2]])
+    dist = [float(np.linalg.norm(f.world_T_cam[:3, 3] - frames[1].world_T_cam[:3, 3])) for f in (frames[0], frames[2])]
+    assert r is not None and r.baseline == pytest.approx(max(dist))
 
 
 def test_triangulated_points_lie_on_the_gt_surface(bag_frames: dict) -> None:

@@ -12,10 +12,13 @@ Three modes:
   below ``median / max_near_ratio`` of this keyframe's points (the far bound already carries twice
   the margin). A
   triangulated range is **distrusted** (not used, and not remembered; :attr:`DepthRangeEstimator.note`
-  says why) when it comes from fewer than ``trust_min_points`` points or its low percentile lies
+  says why) when it comes from fewer than ``trust_min_points`` points, from sources whose largest
+  baseline is below ``min_baseline_ratio`` of the median (pose noise dominates: with 7-Scenes poses a
+  1 cm baseline put the points at 0.3 m where the scene is at 1.5 m), or its low percentile lies
   more than ``max_near_ratio`` times nearer than its median (a few outlier points would spread
   the 48 hypotheses over a useless near range); the union of the recent ranges is used instead, or,
-  with none yet, the triangulated range with its near bound raised to ``median / max_near_ratio``.
+  with none yet, the triangulated range with its near bound raised to ``median / max_near_ratio``
+  (:attr:`DepthRangeEstimator.guessed`: the node then publishes no map for that keyframe).
   Without a triangulated range (textureless images, no baseline) the range of the last maps is
   used, and before any map the envelope ``[depth_min, depth_max]``. Maps whose confidence
   collapsed are not used to narrow the range. The near margin of a triangulated range
@@ -87,6 +90,8 @@ class DepthRangeConfig:
         trust_min_points: fewest triangulated points of a trusted range (>= 1).
         max_near_ratio: largest median / low-percentile ratio of a trusted range (> 1).
         map_disagreement: largest factor between a map's median and the triangulated median (> 1).
+        min_baseline_ratio: smallest baseline / median of a trusted range (>= 0): below, pose noise
+            (a 0.1 deg rotation error moves a ray 2.6 mm at 1.5 m) dominates the depths.
     """
 
     mode: str = FIXED
@@ -105,6 +110,7 @@ class DepthRangeConfig:
     trust_min_points: int = 40
     max_near_ratio: float = 6.0
     map_disagreement: float = 1.6
+    min_baseline_ratio: float = 0.04
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -134,6 +140,8 @@ class DepthRangeConfig:
             raise ConfigError(f"saturation_fraction must be in (0, 1), got {self.saturation_fraction}")
         if not 0.0 <= self.collapse_fraction < 1.0:
             raise ConfigError(f"collapse_fraction must be in [0, 1), got {self.collapse_fraction}")
+        if not (math.isfinite(self.min_baseline_ratio) and self.min_baseline_ratio >= 0):
+            raise ConfigError(f"min_baseline_ratio must be >= 0, got {self.min_baseline_ratio}")
         if self.trust_min_points < 1:
             raise ConfigError(f"trust_min_points must be >= 1, got {self.trust_min_points}")
         for name in ("max_near_ratio", "map_disagreement"):
@@ -209,6 +217,7 @@ class DepthRangeEstimator:
         self.updates = 0
         self.note = ""  # why the last triangulated range was distrusted ("" when it was used)
         self.distrusted = 0
+        self.guessed = False  # the last range: distrusted with nothing recent to fall back on
 
     @property
     def scene_depth(self) -> float | None:
@@ -234,6 +243,7 @@ class DepthRangeEstimator:
         if cfg.mode == FIXED:
             return cfg.depth_min, cfg.depth_max
         self.note = ""
+        self.guessed = False
         if cfg.mode == AUTO and features is not None:
             self.note = self.distrust(features)
             if self.note:
@@ -245,6 +255,7 @@ class DepthRangeEstimator:
                 lo, hi = min(r[0] for r in ranges), max(r[1] for r in ranges)
             elif self.note:  # distrusted and nothing else known: drop the outlying near tail
                 lo, hi = max(features.depth_min, features.median / cfg.max_near_ratio), features.depth_max
+                self.guessed = True
             else:  # this range, its near bound lowered to the recent ones' (never below median / max_near_ratio)
                 lo = max(min(r[0] for r in ranges), features.median / cfg.max_near_ratio)
                 lo, hi = min(lo, features.depth_min), features.depth_max
@@ -263,6 +274,10 @@ class DepthRangeEstimator:
         cfg = self.config
         if features.points < cfg.trust_min_points:
             return f"only {features.points} triangulated points (< {cfg.trust_min_points})"
+        if features.baseline < cfg.min_baseline_ratio * features.median:  # False for NaN (not known)
+            return (f"baseline {100 * features.baseline:.3g} cm is {100 * features.baseline / features.median:.2g} % "
+                    f"of the triangulated median {features.median:.3g} m (< {100 * cfg.min_baseline_ratio:g} %: "
+                    "pose noise dominates)")
         low = features.low if math.isfinite(features.low) else features.depth_min
         if features.median > low * cfg.max_near_ratio:
             return (f"near points at {low:.3g} m are {features.median / low:.1f}x nearer than their median "

@@ -23,6 +23,7 @@ poses have no baseline.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections import OrderedDict
 from collections.abc import Sequence
@@ -92,6 +93,7 @@ class FeatureRange:
         median: median depth of the counted points (the scene depth).
         points: number of counted points.
         low, high: the percentiles before the margin (NaN when not known).
+        baseline: largest camera-centre distance to a source that gave points (NaN when not known).
     """
 
     depth_min: float
@@ -100,6 +102,7 @@ class FeatureRange:
     points: int
     low: float = float("nan")
     high: float = float("nan")
+    baseline: float = float("nan")
 
 
 @dataclass
@@ -260,8 +263,20 @@ class FeatureCache:
         return np.concatenate(parts) if parts else np.zeros(0)
 
     def depth_range(self, ref: Frame, sources: Sequence[Frame]) -> FeatureRange | None:
-        """Depth range of ``ref`` from its matches with ``sources`` (None: too few points)."""
-        return range_from_depths(self.depths(ref, sources), self.config)
+        """Depth range of ``ref`` from its matches with ``sources`` (None: too few points), with the
+        largest baseline of a source that gave points."""
+        f_ref = self.features(ref)
+        parts, baseline = [], float("nan")
+        for src in sources:
+            if (src.stamp_ns, src.name) == (ref.stamp_ns, ref.name):
+                continue
+            d = triangulate_pair(ref, src, f_ref, self.features(src), self.config)
+            if d.size:
+                parts.append(d)
+                b = float(np.linalg.norm(src.world_T_cam[:3, 3] - ref.world_T_cam[:3, 3]))
+                baseline = b if not np.isfinite(baseline) else max(baseline, b)
+        found = range_from_depths(np.concatenate(parts) if parts else np.zeros(0), self.config)
+        return None if found is None else dataclasses.replace(found, baseline=baseline)
 
 
 def estimate_frame_ranges(frames: Sequence[Frame], config: FeatureRangeConfig | None = None,

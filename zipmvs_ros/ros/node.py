@@ -308,6 +308,7 @@ class ZipMVSBase:
         self._camera = model
         early, self._early = self._early, None
         if early is not None:  # the image that came before the first CameraInfo (often frame 0)
+            self._in.inc("images", -1)  # counted when it came
             early[1](early[0])
 
     def _on_pose(self, msg: PoseStamped | PoseWithCovarianceStamped | Odometry) -> None:
@@ -482,7 +483,9 @@ class ZipMVSBase:
         if not partners:
             return None
         features = self._features.depth_range(frame, partners)
-        if features is not None:
+        with self._range_lock:
+            distrusted = features is not None and bool(self._depth_range.distrust(features))
+        if features is not None and not distrusted:  # a distrusted median must not set the keyframe spacing
             self._in.inc("feature_ranges")
             self._feature_depth = features.median
             self._keyframes.set_scene_depth(features.median)
@@ -506,14 +509,18 @@ class ZipMVSBase:
             return
         with self._range_lock:
             d_min, d_max = self._depth_range.current(job.features)
-            note = self._depth_range.note
+            note, guessed = self._depth_range.note, self._depth_range.guessed
         origin = "features" if job.features is not None else cfg.depth_range.mode
         self._last_range = (d_min, d_max, "recent ranges (features distrusted)" if note else origin)
         if note:
             self._out.inc("ranges_distrusted")
             self._range_note = note
-            self.get_logger().warning(f"triangulated depth range distrusted: {note}; using {d_min:.3g}..{d_max:.3g} m",
+            fallback = ("no trusted range yet, keyframe skipped" if guessed else
+                        f"using the recent ranges {d_min:.3g}..{d_max:.3g} m")
+            self.get_logger().warning(f"triangulated depth range distrusted: {note}; {fallback}",
                                       throttle_duration_sec=self._throttle_s)
+            if guessed:  # a map from a range known to be wrong would mislead: the keyframe stays a source
+                return
         self._busy_since = time.monotonic()
         try:
             result = estimator.estimate(job.ref, job.sources, d_min, d_max)

@@ -100,6 +100,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "reference (both) or only before it (past, what a live node can have)")
     p.add_argument("--offline-cache", type=Path, default=None, metavar="JSON",
                    help="with --gt: offline scores kept here between runs (same weights)")
+    p.add_argument("--save-maps", type=Path, default=None, metavar="NPZ",
+                   help="with --gt: also save every map (key: its stamp in ns) to rescore it later")
     p.add_argument("--drain-timeout", type=float, default=60.0,
                    help="--once: longest wait for the node's last inference after the bag ends (s)")
     p.add_argument("--json", type=Path, default=None, help="also write the report as JSON here")
@@ -307,6 +309,8 @@ def run(args: argparse.Namespace) -> BenchReport:
     if args.gt is not None:
         from zipmvs_ros.tools.node_gt import format_gt_report, score_maps
 
+        if args.save_maps is not None:
+            np.savez_compressed(args.save_maps, **{str(k): v for k, v in maps.items()})
         n_views = _param_value(args, "views.n_views", 5)
         gt = score_maps(maps, args.bag, args.gt, offline=not args.no_offline, n_views=int(n_views),
                         cache=args.offline_cache, sources=args.offline_sources)
