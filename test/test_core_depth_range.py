@@ -209,3 +209,12 @@ def test_map_far_from_the_triangulated_median_is_flagged_and_widens_the_next_ran
     assert lo == pytest.approx(1.0 / 1.4) and hi == pytest.approx(4.0 * 1.4)  # both bounds pushed out
     good = est.update(_ramp(1.0, 1.5), used_range=(lo, hi), features=feats)
     assert not good.disagrees and good.updated
+
+
+def test_an_uninformative_envelope_is_a_guess_in_auto_mode() -> None:
+    """Nothing known and 0.1..1000 m: the node makes no map from it; a narrow envelope is used."""
+    wide = DepthRangeEstimator(DepthRangeConfig(mode="auto", depth_min=0.1, depth_max=1000.0))
+    assert wide.current() == (0.1, 1000.0) and wide.guessed
+    narrow = DepthRangeEstimator(DepthRangeConfig(mode="auto", depth_min=60.0, depth_max=200.0))
+    assert narrow.current() == (60.0, 200.0) and not narrow.guessed
+    assert wide.current(_features(1.0, 4.0)) == pytest.approx((1.0, 4.0)) and not wide.guessed

@@ -43,6 +43,11 @@ def test_triangulated_range_brackets_the_scene(bag_frames: dict, name: str) -> N
     r = cache.depth_range(frames[1], [frames[0], frames[2]])
     dist = [float(np.linalg.norm(f.world_T_cam[:3, 3] - frames[1].world_T_cam[:3, 3])) for f in (frames[0], frames[2])]
     assert r is not None and r.baseline == pytest.approx(max(dist))
+    # A source whose baseline is under min_baseline_ratio of its points' median depth gives none.
+    near_only = FeatureCache(FeatureRangeConfig(min_baseline_ratio=min(dist) / r.median * 1.5))
+    kept = near_only.depth_range(frames[1], [frames[0], frames[2]])
+    assert kept is None or kept.points < r.points
+    assert FeatureCache(FeatureRangeConfig(min_baseline_ratio=100.0)).depth_range(frames[1], frames[::2]) is None
 
 
 def test_triangulated_points_lie_on_the_gt_surface(bag_frames: dict) -> None:

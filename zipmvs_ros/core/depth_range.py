@@ -18,7 +18,8 @@ Three modes:
   more than ``max_near_ratio`` times nearer than its median (a few outlier points would spread
   the 48 hypotheses over a useless near range); the union of the recent ranges is used instead, or,
   with none yet, the triangulated range with its near bound raised to ``median / max_near_ratio``
-  (:attr:`DepthRangeEstimator.guessed`: the node then publishes no map for that keyframe).
+  (:attr:`DepthRangeEstimator.guessed`: the node then publishes no map for that keyframe; so also
+  when nothing at all is known yet and the envelope spans more than ``UNINFORMATIVE_RATIO``).
   Without a triangulated range (textureless images, no baseline) the range of the last maps is
   used, and before any map the envelope ``[depth_min, depth_max]``. Maps whose confidence
   collapsed are not used to narrow the range. The near margin of a triangulated range
@@ -67,6 +68,8 @@ FIXED = "fixed"
 AUTO = "auto"
 MAPS = "maps"
 MODES = (FIXED, AUTO, MAPS)
+#: an envelope wider than this (depth_max / depth_min) spreads the hypotheses too thin to be a range
+UNINFORMATIVE_RATIO = 100.0
 
 
 @dataclass(frozen=True)
@@ -262,7 +265,8 @@ class DepthRangeEstimator:
         elif self._lows:
             lo = min(self._lows) * (1.0 - cfg.margin)
             hi = max(self._highs) * (1.0 + cfg.margin)
-        else:
+        else:  # nothing known: the envelope, a guess when it spans more than two decades
+            self.guessed = cfg.mode == AUTO and cfg.depth_max > UNINFORMATIVE_RATIO * cfg.depth_min
             return cfg.depth_min, cfg.depth_max
         lo = max(cfg.depth_min, lo / self._push_near)
         hi = min(cfg.depth_max, hi * self._push_far)

@@ -51,6 +51,8 @@ class FeatureRangeConfig:
         min_points: fewest counted points that give an estimate (>= 3).
         low_percentile, high_percentile: percentiles of the point depths that bound the range.
         margin: relative widening of the percentiles (near ``1 + margin``, far ``1 + 2 margin``), >= 0.
+        min_baseline_ratio: a source whose camera-centre distance is below this share of the median
+            depth of its points gives no points (>= 0): with so little baseline, pose noise dominates.
     """
 
     max_features: int = 1000
@@ -63,6 +65,7 @@ class FeatureRangeConfig:
     low_percentile: float = 2.0
     high_percentile: float = 98.0
     margin: float = 0.5
+    min_baseline_ratio: float = 0.04
 
     def __post_init__(self) -> None:
         if self.max_features < 10:
@@ -80,6 +83,8 @@ class FeatureRangeConfig:
         if not 0.0 <= self.low_percentile < 50.0 < self.high_percentile <= 100.0:
             raise ConfigError("need 0 <= low_percentile < 50 < high_percentile <= 100, got "
                               f"{self.low_percentile}, {self.high_percentile}")
+        if not (math.isfinite(self.min_baseline_ratio) and self.min_baseline_ratio >= 0):
+            raise ConfigError(f"min_baseline_ratio must be >= 0, got {self.min_baseline_ratio}")
         if not (math.isfinite(self.margin) and self.margin >= 0):
             raise ConfigError(f"margin must be >= 0, got {self.margin}")
 
@@ -271,9 +276,9 @@ class FeatureCache:
             if (src.stamp_ns, src.name) == (ref.stamp_ns, ref.name):
                 continue
             d = triangulate_pair(ref, src, f_ref, self.features(src), self.config)
-            if d.size:
+            b = float(np.linalg.norm(src.world_T_cam[:3, 3] - ref.world_T_cam[:3, 3]))
+            if d.size and b >= self.config.min_baseline_ratio * float(np.median(d)):
                 parts.append(d)
-                b = float(np.linalg.norm(src.world_T_cam[:3, 3] - ref.world_T_cam[:3, 3]))
                 baseline = b if not np.isfinite(baseline) else max(baseline, b)
         found = range_from_depths(np.concatenate(parts) if parts else np.zeros(0), self.config)
         return None if found is None else dataclasses.replace(found, baseline=baseline)

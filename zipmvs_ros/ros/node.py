@@ -54,7 +54,7 @@ from zipmvs_ros.core.frame import Frame
 from zipmvs_ros.core.frame_sync import FrameSync, ImageEvent
 from zipmvs_ros.core.fusion import DepthView, fuse_view
 from zipmvs_ros.core.heap import retain_freed_memory
-from zipmvs_ros.core.keyframes import KeyframeBuffer, KeyframePacer, Reason, view_score
+from zipmvs_ros.core.keyframes import KeyframeBuffer, KeyframePacer, Reason, baseline_score, view_score
 from zipmvs_ros.core.poses import AddResult, camera_pose
 from zipmvs_ros.core.rectify import CameraModel, UndistorterCache
 from zipmvs_ros.core.voxel_map import VoxelMap
@@ -116,7 +116,8 @@ INPUT_COUNTERS = (
     "images_held_for_camera_info",
 )
 WORKER_COUNTERS = ("depth_published", "inference_failed", "memory_over_budget", "depth_saturated",
-                   "confidence_collapsed", "points_empty", "ranges_distrusted", "maps_off_median")
+                   "confidence_collapsed", "points_empty", "ranges_distrusted", "maps_off_median",
+                   "keyframes_without_range")
 
 
 def set_passive_openmp() -> None:
@@ -464,7 +465,8 @@ class ZipMVSBase:
             self._in.inc("keyframes_without_sources")
             others = [k for k in self._keyframes.keyframes if k.stamp_ns != stamp_ns]
             depth = self._keyframes.scene_depth
-            self._best_source_score = max((view_score(frame, k, depth) for k in others), default=float("nan"))
+            score = baseline_score if cfg.selection == "buffer" else view_score
+            self._best_source_score = max((score(frame, k, depth) for k in others), default=float("nan"))
             self.get_logger().debug(f"keyframe {stamp_ns} has {len(sources)} usable sources, needs {cfg.min_sources}")
             return
         if self._worker is not None and self._worker.submit(Job(frame, sources, self._world_frame, arrival_s,
@@ -515,12 +517,15 @@ class ZipMVSBase:
         if note:
             self._out.inc("ranges_distrusted")
             self._range_note = note
-            fallback = ("no trusted range yet, keyframe skipped" if guessed else
-                        f"using the recent ranges {d_min:.3g}..{d_max:.3g} m")
-            self.get_logger().warning(f"triangulated depth range distrusted: {note}; {fallback}",
-                                      throttle_duration_sec=self._throttle_s)
-            if guessed:  # a map from a range known to be wrong would mislead: the keyframe stays a source
-                return
+        if guessed:  # a map from a range known to be wrong would mislead: the keyframe stays a source
+            self._out.inc("keyframes_without_range")
+            why = (f"triangulated depth range distrusted ({note})" if note else
+                   f"no triangulated range yet and the envelope {d_min:.3g}..{d_max:.3g} m is too wide")
+            self.get_logger().warning(f"keyframe without a depth map: {why}", throttle_duration_sec=self._throttle_s)
+            return
+        if note:
+            self.get_logger().warning(f"triangulated depth range distrusted: {note}; using the recent ranges "
+                                      f"{d_min:.3g}..{d_max:.3g} m", throttle_duration_sec=self._throttle_s)
         self._busy_since = time.monotonic()
         try:
             result = estimator.estimate(job.ref, job.sources, d_min, d_max)
