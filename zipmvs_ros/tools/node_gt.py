@@ -193,3 +193,45 @@ def format_gt_report(report: GTReport) -> str:
         lines.append("worst abs rel ratio: " + ", ".join(
             f"{f.number:06d} {f.node['abs_rel']:.3f} vs {f.offline['abs_rel']:.3f}" for f in reversed(worst)))
     return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m zipmvs_ros.tools.node_gt --bag B --maps M.npz``: rescore maps saved by
+    ``zipmvs-bench-node --save-maps`` (e.g. against the past-only offline network)."""
+    import argparse
+    import json
+    import sys
+    from dataclasses import asdict
+
+    from zipmvs_ros.errors import ZipMVSError
+    from zipmvs_ros.tools.cli_common import setup_logging
+
+    p = argparse.ArgumentParser(prog="python -m zipmvs_ros.tools.node_gt", description=main.__doc__)
+    p.add_argument("--bag", type=Path, required=True, help="the zipmvs-make-bag --sevenscenes bag")
+    p.add_argument("--maps", type=Path, required=True, help="NPZ from zipmvs-bench-node --save-maps")
+    p.add_argument("--gt", type=Path, default=None, help="7-Scenes folder (default: the one in the bag info)")
+    p.add_argument("--offline-sources", choices=("both", "past"), default="both")
+    p.add_argument("--views", type=int, default=5, help="views of the offline network")
+    p.add_argument("--offline-cache", type=Path, default=None)
+    p.add_argument("--json", type=Path, default=None)
+    p.add_argument("-v", "--verbose", action="store_true")
+    args = p.parse_args(argv)
+    setup_logging(args.verbose)
+    try:
+        with np.load(args.maps) as z:
+            maps = {int(k): z[k] for k in z.files}
+        report = score_maps(maps, args.bag, args.gt, n_views=args.views, cache=args.offline_cache,
+                            sources=args.offline_sources)
+    except (OSError, ValueError, ZipMVSError) as err:
+        print(f"node_gt: error: {err}", file=sys.stderr)
+        return 1
+    print(format_gt_report(report))
+    if args.json:
+        args.json.write_text(json.dumps({"offline_sources": args.offline_sources, "summary": report.summary(),
+                                         "frames": [asdict(f) | {"meets_target": f.meets_target}
+                                                    for f in report.frames]}, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
