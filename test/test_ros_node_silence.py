@@ -55,6 +55,8 @@ def _facts(**kw: object) -> SilenceFacts:
 @pytest.mark.parametrize("delta, needle", [
     ({"poses": 5}, "no images on /cam/image"),
     ({"images": 5, "dropped_no_camera_info": 5}, "5 image(s) dropped: no valid CameraInfo on /cam/info"),
+    ({"images": 5, "posed_frames": 5, "keyframes": 2, "keyframes_without_range": 2},
+     "2 keyframe(s) had no trusted depth range"),
     ({"images": 5, "dropped_no_pose": 5, "poses": 0}, "5 image(s) had no pose within 0.5 s of their stamp on "
                                                       "/cam/pose (0 pose(s) received"),
     ({"images": 5, "posed_frames": 5}, "no keyframe admitted from 5 posed frame(s): motion below threshold, the "
@@ -137,7 +139,12 @@ def silence_node(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Pro
            "-p", "model.inference_hw:=[64,80]", "-p", "model.plan_image_hw:=[256,320]",
            "-p", "diagnostics.silence_s:=1.0", "-p", "diagnostics.period_s:=0.2", "-p", "log_throttle_s:=0.3",
            "-p", "sync.max_wait_s:=0.3", "-p", "input_qos.reliability:=reliable",
-           "-p", "depth.mode:=fixed", "-p", "depth.min:=40.0", "-p", "depth.max:=60.0"]
+           "-p", "depth.mode:=fixed", "-p", "depth.min:=40.0", "-p", "depth.max:=60.0",
+           # The saturation / collapse case below was built on the angle score's sources; with the
+           # buffer's (the default) the shipped weights answer this wrong fixed range with maps that
+           # neither pile up at 60 m nor lose their confidence (highest 0.496): a known gap of fixed
+           # mode, which has no triangulated median to check the map against (docs/node.md).
+           "-p", "views.selection:=score"]
     with open(log_path, "wb") as log:
         proc = subprocess.Popen(cmd, cwd=REPO, env=dict(os.environ), stdout=log, stderr=subprocess.STDOUT)
     probe = Probe(ctx, read_frames(REPO / "bags" / "space_flyaround"))

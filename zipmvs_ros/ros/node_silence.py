@@ -97,6 +97,10 @@ def silence_reasons(delta: Mapping[str, int], facts: SilenceFacts) -> list[str]:
         out.append(f"{d['keyframes_without_sources']} keyframe(s) had fewer than {facts.min_sources} usable source "
                    f"view(s) ({score}; the camera needs a baseline that sees the same scene, and a scene depth "
                    "far from the true one, e.g. from a wrong fixed depth range, scores every view 0)")
+    if get("keyframes_without_range", 0):
+        out.append(f"{d['keyframes_without_range']} keyframe(s) had no trusted depth range (too few triangulated "
+                   "points, too little baseline or outliers; see the warnings and depth_range_note): the camera "
+                   "needs to move a few % of the scene depth over textured surfaces")
     if get("depth_saturated", 0):
         out.append(f"{d['depth_saturated']} depth map(s) saturated at the range bounds ({facts.saturation})")
     if get("dropped_newest_wins", 0):
