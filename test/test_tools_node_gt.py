@@ -84,3 +84,30 @@ def test_scores_against_gt_and_offline(small_bag: Path, seven: Path, tmp_path: P
     assert "1 of 12 frames" in format_gt_report(bad)
     again = score_maps(perfect, small_bag, offline=True, n_views=3, cache=cache, cpu_kernels=False)  # from the cache
     assert again.frames[0].offline == frame.offline and len(cache.read_text()) > 0
+
+
+def test_past_only_offline_sources_and_rescoring_cli(small_bag: Path, seven: Path, tmp_path: Path,
+                                                      capsys: pytest.CaptureFixture[str]) -> None:
+    """--offline-sources past: the offline network only sees earlier frames (what a live node has);
+    the first frame has none and gets no offline score. The CLI rescores maps saved as NPZ."""
+    import json
+
+    from zipmvs_ros.tools import node_gt
+
+    seq = open_sequence(seven)
+    _, positions = bag_positions(small_bag)
+    stamps = sorted(positions)
+    maps = {s: resize_nearest(seq.depth(positions[s]), HW) for s in (stamps[0], stamps[9])}
+    report = score_maps(maps, small_bag, n_views=3, sources="past", cpu_kernels=False)
+    first, late = report.frames
+    assert not first.offline and not first.meets_target  # nothing before the first frame
+    assert late.offline and all(n < late.number for n in late.offline_sources)
+    npz = tmp_path / "maps.npz"
+    np.savez_compressed(npz, **{str(k): v for k, v in maps.items()})
+    out = tmp_path / "rescored.json"
+    assert node_gt.main(["--bag", str(small_bag), "--maps", str(npz), "--offline-sources", "past", "--views", "3",
+                         "--eager", "--json", str(out)]) == 0
+    saved = json.loads(out.read_text())
+    assert saved["offline_sources"] == "past" and saved["summary"]["refs_covered"] == 2
+    assert "2 of 12 frames" in capsys.readouterr().out
+    assert node_gt.main(["--bag", str(small_bag), "--maps", str(tmp_path / "missing.npz")]) == 1

@@ -214,6 +214,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--views", type=int, default=5, help="views of the offline network")
     p.add_argument("--offline-cache", type=Path, default=None)
     p.add_argument("--json", type=Path, default=None)
+    p.add_argument("--eager", action="store_true", help="offline network without the fused CPU kernels")
     p.add_argument("-v", "--verbose", action="store_true")
     args = p.parse_args(argv)
     setup_logging(args.verbose)
@@ -221,7 +222,7 @@ def main(argv: list[str] | None = None) -> int:
         with np.load(args.maps) as z:
             maps = {int(k): z[k] for k in z.files}
         report = score_maps(maps, args.bag, args.gt, n_views=args.views, cache=args.offline_cache,
-                            sources=args.offline_sources)
+                            sources=args.offline_sources, cpu_kernels=not args.eager)
     except (OSError, ValueError, ZipMVSError) as err:
         print(f"node_gt: error: {err}", file=sys.stderr)
         return 1
