@@ -23,6 +23,7 @@ poses have no baseline.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections import OrderedDict
 from collections.abc import Sequence
@@ -50,6 +51,8 @@ class FeatureRangeConfig:
         min_points: fewest counted points that give an estimate (>= 3).
         low_percentile, high_percentile: percentiles of the point depths that bound the range.
         margin: relative widening of the percentiles (near ``1 + margin``, far ``1 + 2 margin``), >= 0.
+        min_baseline_ratio: a source whose camera-centre distance is below this share of the median
+            depth of its points gives no points (>= 0): with so little baseline, pose noise dominates.
     """
 
     max_features: int = 1000
@@ -62,6 +65,7 @@ class FeatureRangeConfig:
     low_percentile: float = 2.0
     high_percentile: float = 98.0
     margin: float = 0.5
+    min_baseline_ratio: float = 0.04
 
     def __post_init__(self) -> None:
         if self.max_features < 10:
@@ -79,6 +83,8 @@ class FeatureRangeConfig:
         if not 0.0 <= self.low_percentile < 50.0 < self.high_percentile <= 100.0:
             raise ConfigError("need 0 <= low_percentile < 50 < high_percentile <= 100, got "
                               f"{self.low_percentile}, {self.high_percentile}")
+        if not (math.isfinite(self.min_baseline_ratio) and self.min_baseline_ratio >= 0):
+            raise ConfigError(f"min_baseline_ratio must be >= 0, got {self.min_baseline_ratio}")
         if not (math.isfinite(self.margin) and self.margin >= 0):
             raise ConfigError(f"margin must be >= 0, got {self.margin}")
 
@@ -91,12 +97,17 @@ class FeatureRange:
         depth_min, depth_max: the range (percentiles with the margin), scene units.
         median: median depth of the counted points (the scene depth).
         points: number of counted points.
+        low, high: the percentiles before the margin (NaN when not known).
+        baseline: largest camera-centre distance to a source that gave points (NaN when not known).
     """
 
     depth_min: float
     depth_max: float
     median: float
     points: int
+    low: float = float("nan")
+    high: float = float("nan")
+    baseline: float = float("nan")
 
 
 @dataclass
@@ -213,7 +224,7 @@ def range_from_depths(depths: np.ndarray, config: FeatureRangeConfig) -> Feature
         return None
     lo, med, hi = np.percentile(d, [config.low_percentile, 50.0, config.high_percentile])
     return FeatureRange(float(lo / (1.0 + config.margin)), float(hi * (1.0 + 2.0 * config.margin)), float(med),
-                        int(d.size))
+                        int(d.size), float(lo), float(hi))
 
 
 class FeatureCache:
@@ -257,8 +268,20 @@ class FeatureCache:
         return np.concatenate(parts) if parts else np.zeros(0)
 
     def depth_range(self, ref: Frame, sources: Sequence[Frame]) -> FeatureRange | None:
-        """Depth range of ``ref`` from its matches with ``sources`` (None: too few points)."""
-        return range_from_depths(self.depths(ref, sources), self.config)
+        """Depth range of ``ref`` from its matches with ``sources`` (None: too few points), with the
+        largest baseline of a source that gave points."""
+        f_ref = self.features(ref)
+        parts, baseline = [], float("nan")
+        for src in sources:
+            if (src.stamp_ns, src.name) == (ref.stamp_ns, ref.name):
+                continue
+            d = triangulate_pair(ref, src, f_ref, self.features(src), self.config)
+            b = float(np.linalg.norm(src.world_T_cam[:3, 3] - ref.world_T_cam[:3, 3]))
+            if d.size and b >= self.config.min_baseline_ratio * float(np.median(d)):
+                parts.append(d)
+                baseline = b if not np.isfinite(baseline) else max(baseline, b)
+        found = range_from_depths(np.concatenate(parts) if parts else np.zeros(0), self.config)
+        return None if found is None else dataclasses.replace(found, baseline=baseline)
 
 
 def estimate_frame_ranges(frames: Sequence[Frame], config: FeatureRangeConfig | None = None,

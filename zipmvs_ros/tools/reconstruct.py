@@ -375,7 +375,8 @@ def summary_line(summary: dict[str, Any]) -> str:
     chunks = summary.get("input", {}).get("damaged_chunks_skipped", 0)
     damage = (f"; skipped {chunks} damaged chunk(s), {summary['input']['damaged_messages_skipped']} message(s)"
               if chunks else "")
-    return (f"{summary['num_views']} views, {summary['total_points']} points, "
+    why = f" ({summary['empty_reason']})" if summary.get("empty_reason") else ""
+    return (f"{summary['num_views']} views, {summary['total_points']} points{why}, "
             f"{summary['mean_runtime_s']:.2f} s per depth map at {hw[0]}x{hw[1]}{peak_text}{damage}")
 
 
