@@ -15,7 +15,7 @@ export ROS_DOMAIN_ID ?= $(shell echo $$(( ($$$$ % 90) + 5 )))
 # Idle OpenMP threads sleep instead of spinning, so the node, replay and tests share the cores.
 export OMP_WAIT_POLICY ?= PASSIVE
 
-.PHONY: install test demo bench clean
+.PHONY: install test demo bench check-aarch64 clean
 
 install: $(STAMP)
 
@@ -35,6 +35,11 @@ demo: $(STAMP)
 
 bench: $(STAMP)
 	$(VENV)/bin/zipmvs-bench --sizes 512x640 --views 5 --repeat 5
+
+# The fused CPU kernels built and tested on aarch64 under qemu (an arm64 Debian root outside the
+# repository, reused; needs root, and minutes to tens of minutes emulated): not part of `make test`.
+check-aarch64:
+	tools/check_aarch64.sh
 
 clean:
 	rm -rf $(VENV) build *.egg-info out

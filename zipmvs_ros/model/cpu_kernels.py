@@ -29,7 +29,9 @@ where autograd is off (``ZipMVS.use_cpu_kernels``, set by ``DepthEstimator``).
 They are compiled together on first use with torch's C++ extension builder (gcc and ninja; about
 10-30 s once, then reused from ``TORCH_EXTENSIONS_DIR``, default ``~/.cache/torch_extensions``).
 Where they cannot be built (no compiler on the robot, a read-only home) ``load_cpu_kernels``
-returns None with one warning and the eager path runs instead.
+returns None with one warning and the eager path runs instead. So it does on a CPU architecture
+their equivalence tests have not passed on (``CHECKED_MACHINES``: x86-64 natively, aarch64 under
+qemu with ``make check-aarch64``): there a kernel could compile and still answer wrong.
 """
 from __future__ import annotations
 
@@ -38,6 +40,7 @@ import functools
 import hashlib
 import logging
 import os
+import platform
 import shutil
 import subprocess
 import sys
@@ -72,6 +75,11 @@ LIBRARY_NAME = "zipmvs_cpu_kernels"
 # parallel_for is an inline OpenMP loop, serial when the extension is compiled without it (its
 # GOMP symbols resolve to the OpenMP runtime torch has already loaded).
 CFLAGS = ("-O3", "-ffp-contract=off", "-fopenmp")
+
+# platform.machine() of the architectures test/test_model_cpu_kernels.py passes on: x86-64 (the
+# AVX-512 / AVX2 / baseline clones) and aarch64 (NEON through the same vector code; checked under
+# qemu by tools/check_aarch64.sh). Anywhere else the loader refuses the kernels.
+CHECKED_MACHINES = frozenset(("x86_64", "AMD64", "aarch64", "arm64"))
 
 Op = Callable[..., torch.Tensor]
 # (channels, groups) the sweep kernel is compiled for (the default config uses (16|32|64, 8)).
@@ -126,7 +134,16 @@ def library_name() -> str:
 
 @functools.lru_cache(maxsize=1)
 def load_cpu_kernels() -> CpuKernels | None:
-    """Build (or reuse the cached build of) the kernels; None, with a warning, if they can't be built."""
+    """Build (or reuse the cached build of) the kernels; None, with a warning, if they can't be
+    built or are not checked on this CPU architecture."""
+    machine = platform.machine()
+    if machine not in CHECKED_MACHINES:
+        LOGGER.warning(
+            "fused CPU kernels not checked on %s (only on %s); using the eager ops",
+            machine or "this architecture",
+            ", ".join(sorted(CHECKED_MACHINES)),
+        )
+        return None
     try:
         from torch.utils import cpp_extension
 
