@@ -4,7 +4,9 @@
 #
 #   1. host tools from Debian: debootstrap, qemu-user-static, binfmt-support (apt-get);
 #   2. an arm64 Debian root (debootstrap, second stage under qemu) with python3, g++ and ninja;
-#   3. a venv in it with the aarch64 CPU torch wheel from PyPI, numpy, opencv, pytest;
+#   3. a venv in it with the aarch64 CPU torch wheel from PyPI, numpy, opencv, pytest (the large
+#      wheels fetched by the host's pip when it has one, natively; their small pure-Python
+#      dependencies by pip in the root: pip evaluates the dependency markers for the host);
 #   4. this checkout copied in, test/test_model_cpu_kernels.py and
 #      test/test_model_cpu_kernels_no_compiler.py run there (the kernels compiled by the root's g++).
 #
@@ -16,7 +18,9 @@
 #   ZIPMVS_AARCH64_ROOT  the arm64 root (default ${XDG_CACHE_HOME:-$HOME/.cache}/zipmvs-aarch64/rootfs)
 #   ZIPMVS_AARCH64_SUITE Debian suite (default bookworm: Python 3.11, gcc 12)
 #   ZIPMVS_AARCH64_MIRROR Debian mirror (default http://deb.debian.org/debian)
-#   TORCH_SPEC           the torch wheel (default torch==2.13.0)
+#   AARCH64_TORCH_SPEC   the torch wheel (default torch==2.10.0: PyPI's aarch64 torch 2.11-2.13
+#                        wheels are CUDA 13 builds that pull in GBs of nvidia-* packages; 2.10.0
+#                        is the newest CPU-only one there)
 #   PYTEST_ARGS          extra pytest arguments (default -x), e.g. "-x -k gru" for a subset
 set -euo pipefail
 
@@ -24,10 +28,11 @@ REPO=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 ROOT=${ZIPMVS_AARCH64_ROOT:-${XDG_CACHE_HOME:-$HOME/.cache}/zipmvs-aarch64/rootfs}
 SUITE=${ZIPMVS_AARCH64_SUITE:-bookworm}
 MIRROR=${ZIPMVS_AARCH64_MIRROR:-http://deb.debian.org/debian}
-TORCH_SPEC=${TORCH_SPEC:-torch==2.13.0}
+TORCH_SPEC=${AARCH64_TORCH_SPEC:-torch==2.10.0}
 PYTEST_ARGS=${PYTEST_ARGS:--x}
 DEBIAN_PACKAGES=python3,python3-venv,python3-dev,g++,ninja-build,ca-certificates
 PIP_PACKAGES=("$TORCH_SPEC" "numpy>=1.24" "opencv-python-headless>=4.8" "pytest>=7")
+WHEELS=/opt/zipmvs-wheels
 VENV=/opt/zipmvs-venv
 SRC=/opt/zipmvs-src
 TESTS=(test/test_model_cpu_kernels.py test/test_model_cpu_kernels_no_compiler.py)
@@ -113,9 +118,17 @@ venv() {
   want=$(printf '%s\n' "${PIP_PACKAGES[@]}")
   if [ ! -e "$ROOT$VENV/.zipmvs-packages" ] || [ "$(cat "$ROOT$VENV/.zipmvs-packages")" != "$want" ]; then
     rm -rf "${ROOT:?}$VENV"
+    mkdir -p "$ROOT$WHEELS"
+    if python3 -m pip --version >/dev/null 2>&1; then
+      timed "pip download (host, aarch64 wheels)" "${NICE[@]}" python3 -m pip download --quiet --progress-bar off \
+        --no-deps --only-binary=:all: --platform manylinux_2_28_aarch64 --platform manylinux2014_aarch64 \
+        --python-version "$("${IN_ROOT[@]}" /usr/bin/python3 -c 'import sys; print("%d.%d" % sys.version_info[:2])')" \
+        -d "$ROOT$WHEELS" "${PIP_PACKAGES[@]}"
+    fi
     timed "venv" "${NICE[@]}" "${IN_ROOT[@]}" /usr/bin/python3 -m venv "$VENV"
     timed "pip install ${PIP_PACKAGES[*]} (emulated)" \
-      "${NICE[@]}" "${IN_ROOT[@]}" "$VENV/bin/pip" install --no-cache-dir --quiet --progress-bar off "${PIP_PACKAGES[@]}"
+      "${NICE[@]}" "${IN_ROOT[@]}" "$VENV/bin/pip" install --no-cache-dir --quiet --progress-bar off \
+      --find-links "$WHEELS" "${PIP_PACKAGES[@]}"
     echo "$want" >"$ROOT$VENV/.zipmvs-packages"
   fi
   "${IN_ROOT[@]}" "$VENV/bin/python" -c 'import platform, torch, numpy; print("torch", torch.__version__, "numpy", numpy.__version__, "on", platform.machine())'
