@@ -8,7 +8,7 @@
 #      wheels fetched by the host's pip when it has one, natively; their small pure-Python
 #      dependencies by pip in the root: pip evaluates the dependency markers for the host);
 #   4. this checkout copied in, test/test_model_cpu_kernels.py and
-#      test/test_model_cpu_kernels_no_compiler.py run there (the kernels compiled by the root's g++).
+#      test/test_model_cpu_kernels_fallback.py run there (the kernels compiled by the root's g++).
 #
 # The root lives outside the repository and is reused on the next run (steps 1-3 are skipped when
 # done; step 3 is redone when the package list changes). Needs root (debootstrap, chroot, mount).
@@ -35,7 +35,7 @@ PIP_PACKAGES=("$TORCH_SPEC" "numpy>=1.24" "opencv-python-headless>=4.8" "pytest>
 WHEELS=/opt/zipmvs-wheels
 VENV=/opt/zipmvs-venv
 SRC=/opt/zipmvs-src
-TESTS=(test/test_model_cpu_kernels.py test/test_model_cpu_kernels_no_compiler.py)
+TESTS=(test/test_model_cpu_kernels.py test/test_model_cpu_kernels_fallback.py)
 NICE=(nice -n 19)
 
 log() { echo "[check-aarch64] $*"; }
@@ -93,6 +93,7 @@ rootfs() {
 }
 
 MOUNTED=()
+PIP_CERT_ARGS=()
 unmount_all() {
   local i
   for ((i = ${#MOUNTED[@]} - 1; i >= 0; i--)); do umount -l "${MOUNTED[i]}" || true; done
@@ -101,13 +102,23 @@ unmount_all() {
 mounts() {
   trap unmount_all EXIT
   local target
-  for target in proc dev; do
+  # /sys: torch's cpuinfo reads the CPU list there.
+  for target in proc sys dev; do
     if ! mountpoint -q "$ROOT/$target"; then
-      if [ "$target" = proc ]; then mount -t proc proc "$ROOT/proc"; else mount --bind /dev "$ROOT/dev"; fi
+      case $target in
+        proc) mount -t proc proc "$ROOT/proc" ;;
+        sys) mount --rbind /sys "$ROOT/sys" && mount --make-rslave "$ROOT/sys" ;;
+        dev) mount --bind /dev "$ROOT/dev" ;;
+      esac
       MOUNTED+=("$ROOT/$target")
     fi
   done
   cp -L /etc/resolv.conf "$ROOT/etc/resolv.conf"
+  # pip in the root trusts what the host trusts (e.g. the CA of a TLS-inspecting proxy).
+  if [ -r /etc/ssl/certs/ca-certificates.crt ]; then
+    cp -L /etc/ssl/certs/ca-certificates.crt "$ROOT/etc/ssl/zipmvs-host-ca.crt"
+    PIP_CERT_ARGS=(--cert /etc/ssl/zipmvs-host-ca.crt)
+  fi
 }
 
 # Prefix that runs a command inside the root with a clean environment.
@@ -128,7 +139,7 @@ venv() {
     timed "venv" "${NICE[@]}" "${IN_ROOT[@]}" /usr/bin/python3 -m venv "$VENV"
     timed "pip install ${PIP_PACKAGES[*]} (emulated)" \
       "${NICE[@]}" "${IN_ROOT[@]}" "$VENV/bin/pip" install --no-cache-dir --quiet --progress-bar off \
-      --find-links "$WHEELS" "${PIP_PACKAGES[@]}"
+      "${PIP_CERT_ARGS[@]}" --find-links "$WHEELS" "${PIP_PACKAGES[@]}"
     echo "$want" >"$ROOT$VENV/.zipmvs-packages"
   fi
   "${IN_ROOT[@]}" "$VENV/bin/python" -c 'import platform, torch, numpy; print("torch", torch.__version__, "numpy", numpy.__version__, "on", platform.machine())'

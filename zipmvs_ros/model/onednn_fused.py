@@ -11,6 +11,9 @@ The ops are ``torch.ops.mkldnn._convolution_pointwise`` and
 fusion. They are not a public API, so ``available()`` checks that they exist (x86 builds with
 oneDNN) and every caller keeps its plain path for when they do not. The arithmetic is the same
 convolution (results agree with the unfused layers to float rounding; the tests compare).
+They are used on x86-64 only (``CHECKED_MACHINES``): on aarch64 (torch 2.10.0's PyPI wheel,
+under qemu 7.2) the 2D transposed op died with SIGILL where torch's own ConvTranspose2d ran, so
+elsewhere ``available()`` is False, with one warning, and the plain layers run.
 
 Used only where autograd is off, the module is in eval mode and its BatchNorm has been folded
 into the convolution (``bn_folding.fold_batchnorm``, what ``DepthEstimator`` runs), on float32
@@ -19,14 +22,28 @@ CPU tensors: ``applies(x, module)``.
 from __future__ import annotations
 
 import functools
+import logging
+import platform
 
 import torch
 from torch import nn
 
+LOGGER = logging.getLogger(__name__)
+
+# platform.machine() where the fused ops are checked against the plain layers.
+CHECKED_MACHINES = frozenset(("x86_64", "AMD64"))
+
 
 @functools.lru_cache(maxsize=1)
 def available() -> bool:
-    """True when this torch build has oneDNN and both fused convolution ops."""
+    """True when this torch build has oneDNN and both fused convolution ops, on x86-64."""
+    machine = platform.machine()
+    if machine not in CHECKED_MACHINES:
+        LOGGER.warning(
+            "oneDNN fused convolutions not used on %s (checked on x86-64 only); using torch's layers",
+            machine or "this architecture",
+        )
+        return False
     if not torch.backends.mkldnn.is_available():
         return False
     try:

@@ -1,6 +1,7 @@
 """Where the fused CPU kernels cannot be had (no compiler, an architecture they are not checked
-on), the loader says so once and inference runs the eager path with the same depth. Run on x86 by
-``make test`` and on aarch64 by ``make check-aarch64``."""
+on), the loader says so once and inference runs the eager path with the same depth; the oneDNN
+fused convolutions likewise off x86-64. Run on x86 by ``make test`` and on aarch64 by
+``make check-aarch64``."""
 from __future__ import annotations
 
 import functools
@@ -14,6 +15,7 @@ import torch
 from zipmvs_ros.core.frame import Frame
 from zipmvs_ros.core.pipeline import DepthEstimator
 from zipmvs_ros.model import cpu_kernels as ck
+from zipmvs_ros.model import onednn_fused
 from zipmvs_ros.model.config import ZipMVSConfig
 from zipmvs_ros.model.zipmvs import ZipMVS
 
@@ -35,8 +37,8 @@ def _fresh_loader(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(ck, "load_cpu_kernels", functools.lru_cache(maxsize=1)(ck.load_cpu_kernels.__wrapped__))
 
 
-def _warnings(caplog: pytest.LogCaptureFixture) -> list[str]:
-    return [r.getMessage() for r in caplog.records if r.name == ck.__name__ and r.levelno == logging.WARNING]
+def _warnings(caplog: pytest.LogCaptureFixture, logger: str = ck.__name__) -> list[str]:
+    return [r.getMessage() for r in caplog.records if r.name == logger and r.levelno == logging.WARNING]
 
 
 def test_without_a_compiler_the_estimator_warns_once_and_runs_eager(
@@ -90,3 +92,16 @@ def test_checked_architectures_go_on_to_build(machine: str, monkeypatch: pytest.
     monkeypatch.setattr(ck.platform, "machine", lambda: machine)
     assert ck.load_cpu_kernels.__wrapped__() is None
     assert calls == [ck.library_name()]
+
+
+@pytest.mark.parametrize("machine", ["aarch64", "riscv64"])
+def test_onednn_fused_convolutions_only_on_x86(machine: str, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture) -> None:
+    monkeypatch.setattr(onednn_fused.platform, "machine", lambda: machine)
+    fresh = functools.lru_cache(maxsize=1)(onednn_fused.available.__wrapped__)
+    monkeypatch.setattr(onednn_fused, "available", fresh)
+    x = torch.randn(1, 8, 6, 7)
+    layer = torch.nn.Conv2d(8, 8, 3, padding=1).eval()
+    with caplog.at_level(logging.WARNING), torch.inference_mode():
+        assert not onednn_fused.applies(x, layer) and not onednn_fused.applies(x, layer)
+    warnings = _warnings(caplog, onednn_fused.__name__)
+    assert len(warnings) == 1 and machine in warnings[0]
