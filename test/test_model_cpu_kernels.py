@@ -11,6 +11,7 @@ import torch
 from zipmvs_ros.core.frame import Frame
 from zipmvs_ros.core.pipeline import DepthEstimator
 from zipmvs_ros.model import cpu_kernels as ck
+from zipmvs_ros.model import onednn_fused
 from zipmvs_ros.model.bn_folding import fold_batchnorm
 from zipmvs_ros.model.config import ZipMVSConfig
 from zipmvs_ros.model.cost_volume import MIN_Z, ViewWeightNet, group_correlation, make_geometry, warp_features
@@ -337,12 +338,18 @@ def test_folded_network_with_kernels_gives_the_folded_eager_depth(
     monkeypatch.setattr(zipmvs_module, "load_cpu_kernels", lambda: replaced)
     model.use_cpu_kernels = True
     fused = predict(model, *_inputs())
-    assert len(calls) == 6  # three U-Net heads, two ARNet heads and the refinement's residual
+    # The three U-Net heads (3D); the two ARNet heads and the refinement's residual (2D) where
+    # oneDNN's fused convs hand them channels-last inputs (x86-64; elsewhere torch's layers give
+    # NCHW and the head runs as the layer itself).
+    assert len(calls) == (6 if onednn_fused.available() else 3)
     # From one channel: three U-Net first layers (48, 5, 5 hypotheses), two ARNet first layers
     # and the refinement's depth branch; the stem of each view's pyramid (3 -> 8, 8 -> 8) and the
     # refinement's image branch and image half of its fusion (3 -> 8, 8 -> 8).
     n_views = _inputs()[0].shape[1]
-    expected = [(1, 1)] * 3 + [(1, 5), (1, 5), (1, 48)] + [(3, 1), (8, 1)] * (n_views + 1)
+    # The U-Nets' first layers take the kernel on their oneDNN path (x86-64); elsewhere the
+    # U-Nets run their plain forward, the first layer as the block itself.
+    unet_first = [(1, 5), (1, 5), (1, 48)] if onednn_fused.available() else []
+    expected = [(1, 1)] * 3 + unet_first + [(3, 1), (8, 1)] * (n_views + 1)
     assert sorted(planar) == sorted(expected)
     assert len(heads) == sum(ZipMVSConfig().gds_directions)  # every GDS direction's head
     assert ck.view_weight_layers(model.view_weights) is not None  # level 3 took the view-weight kernel

@@ -48,6 +48,9 @@ def test_without_a_compiler_the_estimator_warns_once_and_runs_eager(
     monkeypatch.setenv("CXX", str(tmp_path / "no-such-c++"))
     monkeypatch.setenv("TORCH_EXTENSIONS_DIR", str(tmp_path / "extensions"))
     _fresh_loader(monkeypatch)
+    # torch 2.10's own warning about the missing compiler has a broken format string, which
+    # pytest's log capture would turn into an error: keep torch's extension logger out of it.
+    monkeypatch.setattr(logging.getLogger("torch.utils.cpp_extension"), "propagate", False)
     torch.manual_seed(0)
     model = ZipMVS(ZipMVSConfig()).eval()
     frames = _frames()
