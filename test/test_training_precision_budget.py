@@ -67,6 +67,11 @@ def test_budget_report_is_consistent() -> None:
         assert 0.0 <= oracle["best_within_1pct"] <= oracle["best_within_2pct"] <= oracle["best_within_5pct"] <= 1.0
     assert 0.0 <= entry["bracketed"]["share_of_pixels"] <= entry["oracle"]["level1"]["gt_in_span"] + 1e-9
     assert 0.0 <= entry["interval"]["out_of_reach"] <= 1.0
+    ceiling = entry["ceiling"]
+    assert set(ceiling) == {"level1_resolution", "centre_bilinear", "centre_nearest"}
+    # GT at level 1's size brought back by nearest is GT itself on most pixels of a smooth scene.
+    assert ceiling["level1_resolution"]["within_10pct"] > 0.9
+    assert all(0.0 <= v <= 1.0 for shares in ceiling.values() for v in shares.values())
     slots = entry["slots"]
     assert sum(slots["argmax_share"]) == pytest.approx(1.0)
     assert sum(slots["mean_probability"]) == pytest.approx(1.0, abs=1e-5)

@@ -56,6 +56,8 @@ def format_report(report: dict[str, dict[str, object]]) -> str:
         for cf, stages in entry["counterfactual"].items():  # type: ignore[attr-defined]
             for stage, shares in stages.items():
                 lines.append(_row(f"{cf}: {stage}", shares))
+        for name, shares in entry["ceiling"].items():  # type: ignore[attr-defined]
+            lines.append(_row(f"ceiling (GT only): {name}", shares))
         lines.append("")
         for level, oracle in entry["oracle"].items():  # type: ignore[attr-defined]
             lines.append(f"- {level} oracle: nearest hypothesis within 1/2/5 % on "

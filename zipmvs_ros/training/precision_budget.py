@@ -15,6 +15,10 @@ depth nearest-upsampled, as ``zipmvs-eval`` scores the refined output):
   (quantiles), and the share of pixels whose centre error exceeds the half-span (out of reach);
 * ``bracketed``: on level-1 pixels whose GT lies between two adjacent hypotheses, the gap between
   them and the regressed error, both relative (quantiles), and the share within 2 %;
+* ``ceiling``: what a perfect stage would give, from GT alone: GT at level 1's size brought back
+  (nearest) to the input size ("level1_resolution"), and GT at level 2's size upsampled to level
+  1's as the centre is (``bilinear``, the paper's U) or with ``nearest``, scored against GT at
+  level 1's size on pixels whose upsampling support has GT ("centre_bilinear", "centre_nearest");
 * ``slots``: with every level-1 hypothesis symmetric about GT, the share of pixels whose most
   probable hypothesis is each sorted slot and the mean probability per slot (slot 2 is GT: a
   regulariser that reads the cost puts most mass there).
@@ -153,6 +157,13 @@ def _sample_stats(model: ZipMVS, batch: dict[str, torch.Tensor], pool: _Pool) ->
     pool.add("bracketed/gap", _np(gap[inside]))
     pool.add("bracketed/error", _rel(lvl1.depth, gt1, inside))
 
+    # Ceilings from GT alone: level 1's resolution, and level 2's depth as level 1's centre.
+    pool.add("ceiling/level1_resolution", _rel(_at(gt1, size), gt, valid & (_at(gt1, size) > 0)))
+    gt2 = _at(gt, tuple(out.levels[2].depth.shape[2:]))
+    support = F.interpolate((gt2 > 0).to(gt2.dtype), size=h1, mode="bilinear", align_corners=False) > 0.999
+    for mode in ("bilinear", "nearest"):
+        pool.add(f"ceiling/centre_{mode}", _rel(_at(gt2, h1, mode), gt1, v1 & support))
+
     for name, level, symmetric in (("gt_centre_level2", 2, False), ("gt_centre_level1", 1, False),
                                    ("gt_centre_and_speculation_level1", 1, True)):
         with ExitStack() as stack:
@@ -185,6 +196,8 @@ def _group_report(pool: _Pool, hypotheses: int) -> dict[str, object]:
         name: {key.split("/")[-1]: _shares(pool.get(key)) for key in sorted(pool.parts) if key.startswith(f"cf/{name}/")}
         for name in COUNTERFACTUALS
     }
+    report["ceiling"] = {k: _shares(pool.get(f"ceiling/{k}"))
+                         for k in ("level1_resolution", "centre_bilinear", "centre_nearest")}
     report["interval"] = {
         "half_span_rel": _quantiles(pool.get("interval/half_span")),
         "centre_error_rel": _quantiles(pool.get("interval/centre_error")),
@@ -217,7 +230,7 @@ def precision_budget(
         device: where to run.
 
     Returns:
-        {group: {"pixels", "stages", "oracle", "counterfactual", "interval", "bracketed", "slots"}}.
+        {group: {"pixels", "stages", "oracle", "counterfactual", "ceiling", "interval", "bracketed", "slots"}}.
     """
     model.eval()
     pools: dict[str, _Pool] = {}
