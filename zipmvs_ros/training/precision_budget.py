@@ -141,7 +141,7 @@ def _sample_stats(model: ZipMVS, batch: dict[str, torch.Tensor], pool: _Pool) ->
     h1 = tuple(lvl1.depth.shape[2:])
     gt1 = _at(gt, h1)
     v1 = gt1 > 0
-    centre = F.interpolate(out.levels[2].depth, size=h1, mode="bilinear", align_corners=False)
+    centre = _at(out.levels[2].depth, h1, "bilinear")
     hyp1 = lvl1.hypotheses
     half_span = (hyp1[:, -1:] - hyp1[:, :1]) / 2
     pool.add("interval/half_span", _np((half_span / gt1.clamp_min(1e-9))[v1]))
@@ -158,9 +158,10 @@ def _sample_stats(model: ZipMVS, batch: dict[str, torch.Tensor], pool: _Pool) ->
     pool.add("bracketed/error", _rel(lvl1.depth, gt1, inside))
 
     # Ceilings from GT alone: level 1's resolution, and level 2's depth as level 1's centre.
-    pool.add("ceiling/level1_resolution", _rel(_at(gt1, size), gt, valid & (_at(gt1, size) > 0)))
+    gt1_back = _at(gt1, size)
+    pool.add("ceiling/level1_resolution", _rel(gt1_back, gt, valid & (gt1_back > 0)))
     gt2 = _at(gt, tuple(out.levels[2].depth.shape[2:]))
-    support = F.interpolate((gt2 > 0).to(gt2.dtype), size=h1, mode="bilinear", align_corners=False) > 0.999
+    support = _at((gt2 > 0).to(gt2.dtype), h1, "bilinear") > 0.999
     for mode in ("bilinear", "nearest"):
         pool.add(f"ceiling/centre_{mode}", _rel(_at(gt2, h1, mode), gt1, v1 & support))
 
