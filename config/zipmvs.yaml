@@ -44,6 +44,8 @@
       min_sources: 1      # keyframes with fewer usable sources give no depth
       min_score: 0.001    # sources scoring at or below this are not used
       selection: "buffer" # buffer: pose distance near 8 % of the scene depth; score: MVSNet's angle score
+      future_keyframes: 0 # wait for this many later keyframes so sources come from both sides (+latency)
+      future_wait_s: 3.0  # longest wait for them (s)
     depth:
       # auto: each inference's range is triangulated from ORB features of the keyframe and its
       # sources with the poses (no network involved); without enough points, the range of the last
@@ -61,7 +63,8 @@
         max_features: 1000
         min_points: 15
         min_parallax_deg: 0.5
-        margin: 0.5
+        margin: 0.5       # near bound: 2nd percentile / (1 + margin)
+        far_margin: 0.5   # far bound: 98th percentile x (1 + far_margin)
     model:
       weights: ""         # empty: the shipped weights (zipmvs_ros/weights/)
       device: "cpu"       # cuda, cuda:1, ...

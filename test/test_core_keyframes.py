@@ -10,6 +10,7 @@ from zipmvs_ros.errors import ConfigError, InputError
 from zipmvs_ros.core.frame import Frame
 from zipmvs_ros.core.keyframes import (
     KeyframeBuffer,
+    KeyframeLookahead,
     KeyframePacer,
     Reason,
     TARGET_BASELINE,
@@ -299,3 +300,38 @@ def test_pacer_raises_the_thresholds_while_keyframes_outrun_the_network() -> Non
     assert buf.add(_frame(_translated(0.11), 3)).admitted
     with pytest.raises(ConfigError):
         KeyframePacer(max_scale=0.5)
+
+
+def _stamped(stamp_s: float) -> Frame:
+    return Frame(np.zeros((4, 4, 3), np.uint8), np.eye(3), np.eye(4), int(round(stamp_s * 1e9)))
+
+
+def test_lookahead_holds_each_keyframe_until_later_ones_exist() -> None:
+    ahead = KeyframeLookahead(future=2, wait_s=3.0)
+    a, b, c, d = (_stamped(t) for t in (0.0, 0.5, 1.0, 1.5))
+    ahead.add(a, "a")
+    assert ahead.release(a.stamp_ns, 0.0) == []
+    ahead.add(b, "b")
+    assert ahead.release(b.stamp_ns, 0.0) == [] and len(ahead) == 2
+    ahead.add(c, "c")  # a now has two later keyframes: released with its payload, b still waits
+    assert ahead.release(c.stamp_ns, 0.0) == [(a, "a")]
+    ahead.add(d, "d")
+    assert [p for _, p in ahead.release(d.stamp_ns, 0.0)] == ["b"] and len(ahead) == 2
+    # The camera stops: frames keep coming but no keyframe; c goes once the stream moved on 3 s past it.
+    assert ahead.release(c.stamp_ns + int(2.9e9), 0.0) == []
+    assert [p for _, p in ahead.release(c.stamp_ns + int(3.1e9), 0.0)] == ["c"]
+    # The stream ends: d goes after 3 s without any frame (wall clock).
+    assert ahead.release(d.stamp_ns, 2.0) == [] and [p for _, p in ahead.release(d.stamp_ns, 3.5)] == ["d"]
+    ahead.add(a)
+    ahead.clear()
+    assert len(ahead) == 0
+
+
+def test_lookahead_of_zero_releases_at_once_and_rejects_bad_settings() -> None:
+    ahead = KeyframeLookahead(future=0, wait_s=0.0)
+    f = _stamped(1.0)
+    ahead.add(f, 7)
+    assert ahead.release(f.stamp_ns, 0.0) == [(f, 7)]
+    for future, wait in ((-1, 1.0), (1, -0.5), (1, float("nan"))):
+        with pytest.raises(ConfigError):
+            KeyframeLookahead(future, wait)

@@ -34,6 +34,11 @@ def test_triangulated_range_brackets_the_scene(bag_frames: dict, name: str) -> N
     ranges = estimate_frame_ranges(frames, neighbours=1)
     for frame, r in zip(frames, ranges):
         assert r is not None and r.points > 100
+        # The forward-driving robot loses its far matches to the parallax test; the fly-around does not.
+        if name == "ground_robot":
+            assert r.low_parallax > FeatureRangeConfig().low_parallax_share
+        else:
+            assert r.low_parallax < FeatureRangeConfig().low_parallax_share
         p10, p50, p90 = _gt_percentiles(frame, [10, 50, 90])
         assert r.depth_min < p10 and r.depth_max > p90
         assert r.depth_max / r.depth_min < 20.0  # far narrower than a blind 0.1..1000 m
@@ -76,16 +81,25 @@ def test_no_baseline_or_no_texture_gives_no_range(bag_frames: dict) -> None:
 
 
 def test_range_from_depths_percentiles_and_margin() -> None:
-    cfg = FeatureRangeConfig(low_percentile=10.0, high_percentile=90.0, margin=0.5, min_points=5)
-    r = range_from_depths(np.array([np.nan, -1.0, *np.linspace(10.0, 20.0, 101)]), cfg)
+    cfg = FeatureRangeConfig(low_percentile=10.0, high_percentile=90.0, margin=0.5, far_margin=0.25,
+                             low_parallax_share=0.1, far_margin_low_parallax=1.0, min_points=5)
+    depths = np.array([np.nan, -1.0, *np.linspace(10.0, 20.0, 101)])
+    r = range_from_depths(depths, cfg)
     assert r is not None and r.points == 101
-    assert r.depth_min == pytest.approx(11.0 / 1.5) and r.depth_max == pytest.approx(19.0 * 2.0)
+    assert r.depth_min == pytest.approx(11.0 / 1.5) and r.depth_max == pytest.approx(19.0 * 1.25)
     assert r.median == pytest.approx(15.0)
+    # Many matches lost to the parallax test: the far structure they saw is not in the percentiles.
+    assert range_from_depths(depths, cfg, low_parallax=0.1).depth_max == pytest.approx(19.0 * 1.25)
+    wide = range_from_depths(depths, cfg, low_parallax=0.4)
+    assert wide.depth_max == pytest.approx(19.0 * 2.0) and wide.depth_min == pytest.approx(r.depth_min)
+    assert wide.low_parallax == pytest.approx(0.4)
     assert range_from_depths(np.ones(4), cfg) is None
 
 
 @pytest.mark.parametrize("kwargs", [{"max_features": 5}, {"max_dim": 10}, {"ratio": 0.0}, {"min_points": 2},
-                                    {"min_parallax_deg": 0.0}, {"low_percentile": 60.0}, {"margin": -0.1}])
+                                    {"min_parallax_deg": 0.0}, {"low_percentile": 60.0}, {"margin": -0.1},
+                                    {"far_margin": -0.1}, {"far_margin_low_parallax": float("nan")},
+                                    {"low_parallax_share": 1.5}])
 def test_bad_config_is_rejected(kwargs: dict) -> None:
     with pytest.raises(ConfigError):
         FeatureRangeConfig(**kwargs)

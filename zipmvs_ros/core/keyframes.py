@@ -395,3 +395,51 @@ class KeyframeBuffer:
         scored = [s for s in scored if s[0] > min_score]
         scored.sort(key=lambda s: (-s[0], -s[1]))
         return [(s[2], s[0]) for s in scored[:n_src]]
+
+
+class KeyframeLookahead:
+    """Keyframes held back until later keyframes exist, so their sources can come from both sides.
+
+    A live node sees only the past; an offline tool picks sources before and after the reference.
+    Holding each keyframe until ``future`` more keyframes were admitted gives the node the same
+    choice at the cost of that many keyframe intervals of latency. A keyframe is also released
+    when the stream has moved on ``wait_s`` (by image stamps) without giving it enough later
+    keyframes (the camera stopped), and when no frame at all arrived for ``wait_s`` (wall clock:
+    the stream paused or ended), so nothing waits for ever.
+    """
+
+    def __init__(self, future: int, wait_s: float) -> None:
+        if future < 0 or not (np.isfinite(wait_s) and wait_s >= 0.0):
+            raise ConfigError(f"need future >= 0 and a finite wait_s >= 0, got {future}, {wait_s}")
+        self.future = int(future)
+        self.wait_ns = int(round(wait_s * 1e9))
+        self.wait_s = float(wait_s)
+        self._held: list[list] = []  # [frame, payload, later keyframes], oldest first
+
+    def __len__(self) -> int:
+        return len(self._held)
+
+    def add(self, frame: Frame, payload: object = None) -> None:
+        """A new keyframe (with anything the caller needs back at release, e.g. its arrival time)."""
+        for held in self._held:
+            held[2] += 1
+        self._held.append([frame, payload, 0])
+
+    def release(self, last_stamp_ns: int, idle_s: float) -> list[tuple[Frame, object]]:
+        """The keyframes due, oldest first (removed from the holder).
+
+        Args:
+            last_stamp_ns: stamp of the newest frame seen (keyframe or not).
+            idle_s: seconds since that frame arrived.
+        """
+        out: list[tuple[Frame, object]] = []
+        while self._held:
+            frame, payload, later = self._held[0]
+            if later < self.future and last_stamp_ns - frame.stamp_ns <= self.wait_ns and idle_s <= self.wait_s:
+                break
+            self._held.pop(0)
+            out.append((frame, payload))
+        return out
+
+    def clear(self) -> None:
+        self._held.clear()

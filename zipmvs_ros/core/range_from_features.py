@@ -12,11 +12,16 @@ For a reference frame and some source frames whose poses are known:
    angle of at least ``min_parallax_deg`` (smaller angles give depths dominated by noise).
 4. The depths of the counted points along the reference optical axis give the range: the
    ``low_percentile`` divided by ``1 + margin`` and the ``high_percentile`` multiplied by
-   ``1 + 2 * margin``, and the median as the scene depth. Fewer than ``min_points`` points: no
-   estimate (None). The far side gets twice the margin because far points are the ones the
-   parallax test removes most (they sit near the focus of expansion of a forward-moving camera),
-   and because widening it is cheap: the network's hypotheses are spread in inverse depth, where
-   doubling ``d_max`` adds only ``1 / (2 d_max)``.
+   ``1 + far_margin``, and the median as the scene depth. Fewer than ``min_points`` points: no
+   estimate (None).
+5. Far points are the ones the parallax test removes (a forward-moving camera sees them near its
+   focus of expansion), so the counted points can end well short of the scene. When more than
+   ``low_parallax_share`` of the matches that pass the epipolar, in-front and reprojection checks
+   fail only the parallax test, the far bound uses ``far_margin_low_parallax`` instead (the shipped
+   ground-robot bag: about half of them, GT reaching 3x the counted points' 98th percentile; the
+   handheld 7-Scenes and space bags: almost none). A wider far bound is not free: on the held-back
+   7-Scenes bag twice the 98th percentile (the earlier rule everywhere) cost the node's maps 0.006
+   abs rel against 1.5 times it, with no GT pixel beyond either (docs/node.md, "Benchmark").
 
 Works the same whatever the network's weights; it fails only on textureless images or when the
 poses have no baseline.
@@ -50,7 +55,11 @@ class FeatureRangeConfig:
         min_parallax_deg: smallest angle between the two rays of a point (degrees, > 0).
         min_points: fewest counted points that give an estimate (>= 3).
         low_percentile, high_percentile: percentiles of the point depths that bound the range.
-        margin: relative widening of the percentiles (near ``1 + margin``, far ``1 + 2 margin``), >= 0.
+        margin: relative widening of the low percentile (divided by ``1 + margin``), >= 0.
+        far_margin: relative widening of the high percentile (multiplied by ``1 + far_margin``), >= 0.
+        low_parallax_share: share of otherwise good matches failing only the parallax test above
+            which ``far_margin_low_parallax`` replaces ``far_margin`` (in [0, 1]).
+        far_margin_low_parallax: the far widening then (>= 0).
         min_baseline_ratio: a source whose camera-centre distance is below this share of the median
             depth of its points gives no points (>= 0): with so little baseline, pose noise dominates.
     """
@@ -65,6 +74,9 @@ class FeatureRangeConfig:
     low_percentile: float = 2.0
     high_percentile: float = 98.0
     margin: float = 0.5
+    far_margin: float = 0.5
+    low_parallax_share: float = 0.1
+    far_margin_low_parallax: float = 1.0
     min_baseline_ratio: float = 0.04
 
     def __post_init__(self) -> None:
@@ -85,8 +97,12 @@ class FeatureRangeConfig:
                               f"{self.low_percentile}, {self.high_percentile}")
         if not (math.isfinite(self.min_baseline_ratio) and self.min_baseline_ratio >= 0):
             raise ConfigError(f"min_baseline_ratio must be >= 0, got {self.min_baseline_ratio}")
-        if not (math.isfinite(self.margin) and self.margin >= 0):
-            raise ConfigError(f"margin must be >= 0, got {self.margin}")
+        if not 0.0 <= self.low_parallax_share <= 1.0:
+            raise ConfigError(f"low_parallax_share must be in [0, 1], got {self.low_parallax_share}")
+        for name in ("margin", "far_margin", "far_margin_low_parallax"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise ConfigError(f"{name} must be >= 0, got {value}")
 
 
 @dataclass(frozen=True)
@@ -99,6 +115,8 @@ class FeatureRange:
         points: number of counted points.
         low, high: the percentiles before the margin (NaN when not known).
         baseline: largest camera-centre distance to a source that gave points (NaN when not known).
+        low_parallax: share of the matches passing the other checks that failed only the parallax
+            test (NaN when not known); above ``low_parallax_share`` the far bound got the wider margin.
     """
 
     depth_min: float
@@ -108,6 +126,7 @@ class FeatureRange:
     low: float = float("nan")
     high: float = float("nan")
     baseline: float = float("nan")
+    low_parallax: float = float("nan")
 
 
 @dataclass
@@ -182,14 +201,20 @@ def triangulate_pair(ref: Frame, src: Frame, f_ref: Features, f_src: Features,
     Returns:
         (P,) float64 positive depths, scene units (empty when nothing passes).
     """
+    return _triangulate(ref, src, f_ref, f_src, config)[0]
+
+
+def _triangulate(ref: Frame, src: Frame, f_ref: Features, f_src: Features,
+                 config: FeatureRangeConfig) -> tuple[np.ndarray, int]:
+    """:func:`triangulate_pair`'s depths and the number of matches that failed only the parallax test."""
     pairs = match_features(f_ref, f_src, config.ratio)
     if len(pairs) == 0:
-        return np.zeros(0)
+        return np.zeros(0), 0
     xy_r, xy_s = f_ref.xy[pairs[:, 0]], f_src.xy[pairs[:, 1]]
     scale = max(ref.hw) / min(config.max_dim, max(ref.hw))  # thresholds are in reduced-image pixels
     keep = _epipolar_distance(ref, src, xy_r, xy_s) <= config.max_epipolar_px * scale
     if not keep.any():
-        return np.zeros(0)
+        return np.zeros(0), 0
     xy_r, xy_s = xy_r[keep], xy_s[keep]
     X = cv2.triangulatePoints(_projection(ref), _projection(src), xy_r.T.copy(), xy_s.T.copy())
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -212,19 +237,27 @@ def triangulate_pair(ref: Frame, src: Frame, f_ref: Features, f_src: Features,
     ray_s = world - src.world_T_cam[:3, 3]
     with np.errstate(divide="ignore", invalid="ignore"):
         cos = np.sum(ray_r * ray_s, axis=1) / (np.linalg.norm(ray_r, axis=1) * np.linalg.norm(ray_s, axis=1))
-    ok &= np.degrees(np.arccos(np.clip(np.nan_to_num(cos, nan=1.0), -1.0, 1.0))) >= config.min_parallax_deg
-    return depths[ok & np.isfinite(depths)]
+    ok &= np.isfinite(depths)
+    wide = np.degrees(np.arccos(np.clip(np.nan_to_num(cos, nan=1.0), -1.0, 1.0))) >= config.min_parallax_deg
+    return depths[ok & wide], int(np.count_nonzero(ok & ~wide))
 
 
-def range_from_depths(depths: np.ndarray, config: FeatureRangeConfig) -> FeatureRange | None:
-    """Robust range of point depths (percentiles and margin; None when fewer than ``min_points``)."""
+def range_from_depths(depths: np.ndarray, config: FeatureRangeConfig,
+                      low_parallax: float = float("nan")) -> FeatureRange | None:
+    """Robust range of point depths (percentiles and margins; None when fewer than ``min_points``).
+
+    Args:
+        depths: (P,) point depths; non-finite and non-positive ones are ignored.
+        low_parallax: share of matches that failed only the parallax test (NaN: not known, taken as 0).
+    """
     d = np.asarray(depths, dtype=np.float64)
     d = d[np.isfinite(d) & (d > 0)]
     if d.size < config.min_points:
         return None
     lo, med, hi = np.percentile(d, [config.low_percentile, 50.0, config.high_percentile])
-    return FeatureRange(float(lo / (1.0 + config.margin)), float(hi * (1.0 + 2.0 * config.margin)), float(med),
-                        int(d.size), float(lo), float(hi))
+    far = config.far_margin_low_parallax if low_parallax > config.low_parallax_share else config.far_margin
+    return FeatureRange(float(lo / (1.0 + config.margin)), float(hi * (1.0 + far)), float(med),
+                        int(d.size), float(lo), float(hi), low_parallax=float(low_parallax))
 
 
 class FeatureCache:
@@ -271,16 +304,19 @@ class FeatureCache:
         """Depth range of ``ref`` from its matches with ``sources`` (None: too few points), with the
         largest baseline of a source that gave points."""
         f_ref = self.features(ref)
-        parts, baseline = [], float("nan")
+        parts, baseline, flat = [], float("nan"), 0
         for src in sources:
             if (src.stamp_ns, src.name) == (ref.stamp_ns, ref.name):
                 continue
-            d = triangulate_pair(ref, src, f_ref, self.features(src), self.config)
+            d, n_flat = _triangulate(ref, src, f_ref, self.features(src), self.config)
             b = float(np.linalg.norm(src.world_T_cam[:3, 3] - ref.world_T_cam[:3, 3]))
             if d.size and b >= self.config.min_baseline_ratio * float(np.median(d)):
                 parts.append(d)
+                flat += n_flat
                 baseline = b if not np.isfinite(baseline) else max(baseline, b)
-        found = range_from_depths(np.concatenate(parts) if parts else np.zeros(0), self.config)
+        counted = sum(p.size for p in parts)
+        share = flat / (flat + counted) if counted else float("nan")
+        found = range_from_depths(np.concatenate(parts) if parts else np.zeros(0), self.config, share)
         return None if found is None else dataclasses.replace(found, baseline=baseline)
 
 

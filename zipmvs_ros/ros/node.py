@@ -56,7 +56,8 @@ from zipmvs_ros.core.frame import Frame
 from zipmvs_ros.core.frame_sync import FrameSync, ImageEvent
 from zipmvs_ros.core.fusion import DepthView, fuse_view
 from zipmvs_ros.core.heap import retain_freed_memory
-from zipmvs_ros.core.keyframes import KeyframeBuffer, KeyframePacer, Reason, baseline_score, view_score
+from zipmvs_ros.core.keyframes import (KeyframeBuffer, KeyframeLookahead, KeyframePacer, Reason, baseline_score,
+                                       view_score)
 from zipmvs_ros.core.pose_jumps import PoseJumpDetector
 from zipmvs_ros.core.poses import AddResult, camera_pose, rotation_angle_deg
 from zipmvs_ros.core.rectify import CameraModel, UndistorterCache
@@ -200,6 +201,8 @@ class ZipMVSBase:
         self._keyframes = KeyframeBuffer(cfg.keyframes_max_size, cfg.min_translation_ratio, cfg.min_rotation_deg,
                                          initial_scene_depth=self._initial_scene_depth(), eviction=cfg.eviction)
         self._pacer = KeyframePacer(cfg.pace_max_scale)
+        self._lookahead = KeyframeLookahead(cfg.future_keyframes, cfg.future_wait_s)
+        self._last_posed = (0, time.monotonic())  # (stamp ns, monotonic s) of the last posed frame
         self._features = FeatureCache(cfg.features, max_frames=cfg.keyframes_max_size + 2)
         self._feature_depth: float | None = None
         with self._range_lock:
@@ -238,6 +241,7 @@ class ZipMVSBase:
         self._keyframes.clear()
         self._keyframes.set_scene_depth(self._initial_scene_depth())
         self._pacer.reset()
+        self._lookahead.clear()
         self._features.clear()
         self._feature_depth = None
         with self._range_lock:
@@ -611,13 +615,33 @@ class ZipMVSBase:
         if adm.reason is Reason.DUPLICATE_STAMP:
             self._in.inc("dropped_duplicate")
             return
+        self._last_posed = (stamp_ns, time.monotonic())
         if not adm.admitted:
             t, r = self._motion
             self._motion = (float(np.fmax(t, adm.translation_ratio)), float(np.fmax(r, adm.rotation_deg)))
+            self._release_lookahead()
             return
         self._motion = (float("nan"), float("nan"))
         self._in.inc("keyframes")
         self._keyframes.threshold_scale = self._pacer.admitted(arrival_s, self._inference_s.percentile(50))
+        if cfg.future_keyframes == 0:
+            self._submit_keyframe(frame, arrival_s)
+            return
+        self._lookahead.add(frame, arrival_s)
+        self.get_logger().debug(f"keyframe {stamp_ns} held for {cfg.future_keyframes} later keyframe(s) "
+                                f"(at most {cfg.future_wait_s:g} s)")
+        self._release_lookahead()
+
+    def _release_lookahead(self) -> None:
+        """Submit the held keyframes that are due (:class:`KeyframeLookahead`), oldest first."""
+        last_stamp, last_s = self._last_posed
+        for frame, arrival_s in self._lookahead.release(last_stamp, time.monotonic() - last_s):
+            self._submit_keyframe(frame, arrival_s)  # type: ignore[arg-type]
+
+    def _submit_keyframe(self, frame: Frame, arrival_s: float) -> None:
+        """Choose the sources of a keyframe, triangulate its range and hand it to the worker."""
+        cfg = self.config
+        stamp_ns = frame.stamp_ns
         scored = self._keyframes.scored_sources(frame, cfg.n_views - 1, cfg.min_score, selection=cfg.selection)
         features = self._triangulate(frame, [k for k, _ in scored]) if cfg.depth_range.mode == "auto" else None
         if features is not None and not scored:  # scored at a wrong scene depth before: score again
@@ -625,7 +649,8 @@ class ZipMVSBase:
         sources = [k for k, _ in scored]
         self.get_logger().debug(
             f"keyframe {stamp_ns}: {cfg.selection} sources " + ", ".join(
-                f"{(stamp_ns - k.stamp_ns) / 1e9:.2f} s back (score {score:.3g})" for k, score in scored)
+                (f"{(stamp_ns - k.stamp_ns) / 1e9:.2f} s back" if k.stamp_ns < stamp_ns else
+                 f"{(k.stamp_ns - stamp_ns) / 1e9:.2f} s ahead") + f" (score {score:.3g})" for k, score in scored)
             + f" at scene depth {self._keyframes.scene_depth:.3g} m")
         if len(sources) < cfg.min_sources:
             self._in.inc("keyframes_without_sources")
@@ -692,6 +717,7 @@ class ZipMVSBase:
         if note:
             self.get_logger().warning(f"triangulated depth range distrusted: {note}; using the recent ranges "
                                       f"{d_min:.3g}..{d_max:.3g} m", throttle_duration_sec=self._throttle_s)
+        self.get_logger().debug(f"keyframe {job.ref.stamp_ns}: depth range {d_min:.3g}..{d_max:.3g} m ({origin})")
         self._busy_since = time.monotonic()
         try:
             result = estimator.estimate(job.ref, job.sources, d_min, d_max)
@@ -806,8 +832,10 @@ class ZipMVSBase:
         return counts
 
     def _housekeeping(self) -> None:
-        """Release images whose pose came; say why when inputs arrive and no depth comes out."""
+        """Release images whose pose came and keyframes that waited long enough for later ones; say
+        why when inputs arrive and no depth comes out."""
         self._release_ready()
+        self._release_lookahead()
         now = time.monotonic()
         delta = self._silence.check(now, self._counts(), self._last_output_s)
         if delta is None:

@@ -93,6 +93,11 @@ SPECS: tuple[ParamSpec, ...] = (
     ParamSpec("views.selection", "buffer", "source choice: buffer (pose distance around an optimal baseline "
               "relative to the scene depth, small rotation) or score (MVSNet's triangulation-angle score)",
               choices=("buffer", "score")),
+    ParamSpec("views.future_keyframes", 0, "keyframes after the reference to wait for, so that its sources can "
+              "come from both sides of it (adds that many keyframe intervals to the latency; 0: the "
+              "reference is processed as it arrives)", low=0, high=8),
+    ParamSpec("views.future_wait_s", 3.0, "longest a reference waits for its future keyframes (s); then it "
+              "is processed with the sources it has", low=0.0, high=60.0),
     ParamSpec("image.transport", "raw", "raw: sensor_msgs/Image on `image`; compressed: "
               "sensor_msgs/CompressedImage (jpeg/png) on `<image>/compressed`, as image_transport names it",
               choices=("raw", "compressed")),
@@ -119,8 +124,10 @@ SPECS: tuple[ParamSpec, ...] = (
               low=3, high=100000),
     ParamSpec("depth.features.min_parallax_deg", 0.5, "auto mode: smallest ray angle of a triangulated point "
               "(deg)", low=0.01, high=45.0),
-    ParamSpec("depth.features.margin", 0.5, "auto mode: the 2nd / 98th percentile of the point depths are "
-              "divided by 1 + margin / multiplied by 1 + 2 margin", low=0.0, high=10.0),
+    ParamSpec("depth.features.margin", 0.5, "auto mode: the 2nd percentile of the point depths is divided by "
+              "1 + margin for the near bound", low=0.0, high=10.0),
+    ParamSpec("depth.features.far_margin", 0.5, "auto mode: the 98th percentile of the point depths is "
+              "multiplied by 1 + far_margin for the far bound", low=0.0, high=10.0),
     ParamSpec("model.weights", "", "checkpoint path; empty: the shipped weights"),
     ParamSpec("model.device", "cpu", "torch device, e.g. cpu, cuda, cuda:1"),
     ParamSpec("model.dtype", "fp32", "fp32, or fp16 / bf16 on CUDA", choices=("fp32", "fp16", "bf16")),
@@ -188,6 +195,8 @@ class NodeConfig:
     min_sources: int
     min_score: float
     selection: str
+    future_keyframes: int
+    future_wait_s: float
     depth_range: DepthRangeConfig
     features: FeatureRangeConfig
     weights: str | None
@@ -292,6 +301,9 @@ def config_from_values(values: Mapping[str, Any]) -> NodeConfig:
     if v["views.min_sources"] > v["views.n_views"] - 1:
         raise ConfigError(f"parameter views.min_sources ({v['views.min_sources']}) must be <= views.n_views - 1 "
                           f"({v['views.n_views'] - 1})")
+    if v["views.future_keyframes"] >= v["keyframes.max_size"]:
+        raise ConfigError(f"parameter views.future_keyframes ({v['views.future_keyframes']}) must be < "
+                          f"keyframes.max_size ({v['keyframes.max_size']}): the reference must still be held")
     if v["views.n_views"] > v["keyframes.max_size"]:
         raise ConfigError(f"parameter views.n_views ({v['views.n_views']}) must be <= keyframes.max_size "
                           f"({v['keyframes.max_size']}): sources are chosen among the keyframes")
@@ -313,7 +325,8 @@ def config_from_values(values: Mapping[str, Any]) -> NodeConfig:
         features = FeatureRangeConfig(max_features=v["depth.features.max_features"],
                                       min_points=v["depth.features.min_points"],
                                       min_parallax_deg=v["depth.features.min_parallax_deg"],
-                                      margin=v["depth.features.margin"])
+                                      margin=v["depth.features.margin"],
+                                      far_margin=v["depth.features.far_margin"])
         fusion = FusionConfig(conf_threshold=v["points.min_confidence"], geo_pixel=v["map.geo_pixel"],
                               geo_depth=v["map.geo_depth"], min_consistent=v["map.min_consistent"])
     except ConfigError as err:
@@ -343,6 +356,8 @@ def config_from_values(values: Mapping[str, Any]) -> NodeConfig:
         min_sources=v["views.min_sources"],
         min_score=v["views.min_score"],
         selection=v["views.selection"],
+        future_keyframes=v["views.future_keyframes"],
+        future_wait_s=v["views.future_wait_s"],
         depth_range=depth_range,
         features=features,
         weights=v["model.weights"] or None,

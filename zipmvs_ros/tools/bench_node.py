@@ -106,6 +106,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="--once: longest wait for the node's last inference after the bag ends (s)")
     p.add_argument("--json", type=Path, default=None, help="also write the report as JSON here")
     p.add_argument("--start-timeout", type=float, default=120.0, help="seconds to wait for the node")
+    p.add_argument("--node-log-level", default=None, choices=("debug", "info", "warn", "error"),
+                   help="the node's log level (debug: the sources and scores of every keyframe)")
     p.add_argument("-v", "--verbose", action="store_true")
     return p
 
@@ -200,6 +202,8 @@ def run(args: argparse.Namespace) -> BenchReport:
         node_cmd += depth_range_overrides(args.bag, args.depth_margin)
     for override in args.param:
         node_cmd += ["-p", override]
+    if args.node_log_level:
+        node_cmd += ["--log-level", f"{NS.strip('/').replace('/', '.')}.zipmvs_node:={args.node_log_level}"]
     LOG.info("ROS domain %s (localhost only); node: %s", env["ROS_DOMAIN_ID"], " ".join(node_cmd[3:]))
 
     ctx = rclpy.Context()
