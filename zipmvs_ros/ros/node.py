@@ -921,6 +921,7 @@ class ZipMVSBase:
             "scene_depth_m": self._keyframes.scene_depth,
             "keyframes_held": len(self._keyframes),
             "keyframe_threshold_scale": self._keyframes.threshold_scale,
+            "keyframes_awaiting_later": len(self._lookahead),
             "jobs_submitted": stats.submitted,
             "dropped_newest_wins": stats.dropped,
             "jobs_processed": stats.processed,
