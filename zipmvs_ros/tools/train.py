@@ -33,6 +33,7 @@ import hashlib
 import json
 import logging
 import lzma
+import math
 import shutil
 import subprocess
 from datetime import datetime, timezone
@@ -145,6 +146,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="before each validation, re-estimate BatchNorm statistics over N training batches")
     p.add_argument("--gds-choice-loss", action="store_true",
                    help="supervise GDS's best candidate per pixel and its direction choice (see training/loss.py)")
+    p.add_argument("--slot-loss", type=float, default=0.0, metavar="W",
+                   help="levels 2 and 1: weight of the cross-entropy of the hypothesis probabilities against GT's "
+                        "two bracketing hypotheses (training/loss.py: slot_cross_entropy; 0: off)")
     p.add_argument("--export-best", type=Path, default=None,
                    help="copy the best-validating weights here whenever they improve")
     p.add_argument("--cache-dir", type=Path, default=None, help="where rendered samples are kept (default RUN_DIR/cache)")
@@ -242,9 +246,17 @@ def _settings(args: argparse.Namespace, data: TrainingData) -> TrainSettings:
         checkpoint_every=args.checkpoint_every,
         validate_every=args.validate_every,
         bn_recalibration_batches=args.bn_recalibrate,
-        loss_weights=LossWeights(speculative_best=0.5, speculative_choice=0.1) if args.gds_choice_loss else LossWeights(),
+        loss_weights=_loss_weights(args),
         part_weights=tuple(data.weights) if isinstance(data.train, ConcatDataset) else (),
     )
+
+
+def _loss_weights(args: argparse.Namespace) -> LossWeights:
+    """The loss weights the flags ask for (--gds-choice-loss, --slot-loss)."""
+    if args.slot_loss < 0 or not math.isfinite(args.slot_loss):
+        raise ConfigError(f"--slot-loss must be a finite weight >= 0, got {args.slot_loss}")
+    gds = {"speculative_best": 0.5, "speculative_choice": 0.1} if args.gds_choice_loss else {}
+    return LossWeights(**gds, slot2=args.slot_loss, slot1=args.slot_loss)
 
 
 def _metadata(args: argparse.Namespace, data: TrainingData) -> dict:

@@ -29,6 +29,11 @@ class LossWeights:
     #: (0: off, the default; zipmvs-train --gds-choice-loss sets 0.5 and 0.1).
     speculative_best: float = 0.0
     speculative_choice: float = 0.0
+    #: Levels 2 and 1: cross-entropy of the probabilities over the five hypotheses against the
+    #: split of GT between its two bracketing hypotheses (:func:`slot_cross_entropy`; 0: off, the
+    #: default; zipmvs-train --slot-loss W sets both).
+    slot2: float = 0.0
+    slot1: float = 0.0
 
 
 def _gt_at(depth_gt: torch.Tensor, mask: torch.Tensor, size: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
@@ -78,6 +83,51 @@ def speculation_terms(
     return best_err[m].mean(), choice[m].mean()
 
 
+def slot_target(hypotheses: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
+    """The probabilities over sorted hypotheses whose expectation is ``gt``, on its two neighbours.
+
+    GT between hypotheses j and j+1 gets (1 - t, t) there, t = (gt - d_j) / (d_{j+1} - d_j); GT
+    outside the hypotheses gets all of it on the nearer end one.
+
+    Args:
+        hypotheses: (B, D, h, w) depths sorted increasing along D.
+        gt: (B, 1, h, w) GT depth.
+
+    Returns:
+        (B, D, h, w) target probabilities (each pixel sums to 1).
+    """
+    d = hypotheses.shape[1]
+    upper = torch.searchsorted(hypotheses.permute(0, 2, 3, 1).contiguous(),
+                               gt.permute(0, 2, 3, 1).contiguous()).permute(0, 3, 1, 2)  # (B, 1, h, w) in [0, D]
+    hi = upper.clamp(1, d - 1)
+    lo = hi - 1
+    d_lo, d_hi = hypotheses.gather(1, lo), hypotheses.gather(1, hi)
+    t = ((gt - d_lo) / (d_hi - d_lo).clamp_min(1e-12)).clamp(0.0, 1.0)
+    target = torch.zeros_like(hypotheses)
+    target.scatter_add_(1, lo, 1.0 - t)
+    target.scatter_add_(1, hi, t)
+    return target
+
+
+def slot_cross_entropy(probability: torch.Tensor, hypotheses: torch.Tensor, depth_gt: torch.Tensor,
+                       mask: torch.Tensor) -> torch.Tensor:
+    """Mean cross-entropy of a level's probabilities against :func:`slot_target` over valid pixels.
+
+    The relative-L1 terms only see the regressed expectation, which a network can match on average
+    with a fixed blend of slots whatever the cost says (docs/precision.md); this term asks for the
+    mass where GT is. The hypotheses are taken as given (no gradient through the target).
+
+    Args:
+        probability, hypotheses: (B, D, h, w); depth_gt, mask: (B, H, W).
+    """
+    gt, m = _gt_at(depth_gt, mask, tuple(probability.shape[2:]))
+    if not bool(m.any()):
+        return probability.sum() * 0.0
+    target = slot_target(hypotheses.detach(), gt)
+    ce = -(target * torch.log(probability.clamp_min(1e-8))).sum(dim=1, keepdim=True)
+    return ce[m].mean()
+
+
 def zipmvs_loss(
     output: ZipMVSOutput, depth_gt: torch.Tensor, mask: torch.Tensor, weights: LossWeights | None = None
 ) -> tuple[torch.Tensor, dict[str, float]]:
@@ -104,5 +154,9 @@ def zipmvs_loss(
             best, choice = speculation_terms(lvl.speculative_candidates, lvl.speculative_probability, depth_gt, mask)
             terms[f"speculative{level}_best"] = (w.speculative_best, best)
             terms[f"speculative{level}_choice"] = (w.speculative_choice, choice)
+    for level, weight in ((2, w.slot2), (1, w.slot1)):
+        if weight > 0:
+            lvl = output.levels[level]
+            terms[f"slot{level}"] = (weight, slot_cross_entropy(lvl.probability, lvl.hypotheses, depth_gt, mask))
     total = sum(weight * value for weight, value in terms.values())
     return total, {name: float(value.detach()) for name, (_, value) in terms.items()}
