@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import enum
 import logging
+from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -414,16 +415,16 @@ class KeyframeLookahead:
         self.future = int(future)
         self.wait_ns = int(round(wait_s * 1e9))
         self.wait_s = float(wait_s)
-        self._held: list[list] = []  # [frame, payload, later keyframes], oldest first
+        self._held: deque[tuple[Frame, object, int]] = deque()  # (frame, payload, its number), oldest first
+        self._added = 0  # keyframes added so far: those after number n are self._added - 1 - n
 
     def __len__(self) -> int:
         return len(self._held)
 
     def add(self, frame: Frame, payload: object = None) -> None:
         """A new keyframe (with anything the caller needs back at release, e.g. its arrival time)."""
-        for held in self._held:
-            held[2] += 1
-        self._held.append([frame, payload, 0])
+        self._held.append((frame, payload, self._added))
+        self._added += 1
 
     def release(self, last_stamp_ns: int, idle_s: float) -> list[tuple[Frame, object]]:
         """The keyframes due, oldest first (removed from the holder).
@@ -434,10 +435,11 @@ class KeyframeLookahead:
         """
         out: list[tuple[Frame, object]] = []
         while self._held:
-            frame, payload, later = self._held[0]
+            frame, payload, number = self._held[0]
+            later = self._added - 1 - number
             if later < self.future and last_stamp_ns - frame.stamp_ns <= self.wait_ns and idle_s <= self.wait_s:
                 break
-            self._held.pop(0)
+            self._held.popleft()
             out.append((frame, payload))
         return out
 

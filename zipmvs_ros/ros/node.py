@@ -624,12 +624,10 @@ class ZipMVSBase:
         self._motion = (float("nan"), float("nan"))
         self._in.inc("keyframes")
         self._keyframes.threshold_scale = self._pacer.admitted(arrival_s, self._inference_s.percentile(50))
-        if cfg.future_keyframes == 0:
-            self._submit_keyframe(frame, arrival_s)
-            return
-        self._lookahead.add(frame, arrival_s)
-        self.get_logger().debug(f"keyframe {stamp_ns} held for {cfg.future_keyframes} later keyframe(s) "
-                                f"(at most {cfg.future_wait_s:g} s)")
+        self._lookahead.add(frame, arrival_s)  # with views.future_keyframes 0 it is released at once
+        if cfg.future_keyframes:
+            self.get_logger().debug(f"keyframe {stamp_ns} held for {cfg.future_keyframes} later keyframe(s) "
+                                    f"(at most {cfg.future_wait_s:g} s)")
         self._release_lookahead()
 
     def _release_lookahead(self) -> None:
