@@ -71,6 +71,16 @@ class OutputProbe:
         self.node.destroy_node()
 
 
+def node_args(ns: str, image: str, camera_info: str, pose: str, *params: str) -> list[str]:
+    """``--ros-args`` of a zipmvs_node in namespace ``ns`` with the shipped config, its three inputs
+    remapped to the given topics and each of ``params`` ("name:=value") as a ``-p`` override."""
+    args = ["--ros-args", "-r", f"__ns:={ns}", "--params-file", str(REPO / "config" / "zipmvs.yaml"),
+            "-r", f"image:={image}", "-r", f"camera_info:={camera_info}", "-r", f"pose:={pose}"]
+    for param in params:
+        args += ["-p", param]
+    return args
+
+
 def start_node(args: Sequence[str], log_path: Path, module: str = "zipmvs_ros.ros.node") -> subprocess.Popen[bytes]:
     """Start a node process (``python -m module --ros-args ...``) logging to ``log_path``."""
     with open(log_path, "wb") as log:

@@ -31,7 +31,7 @@ from zipmvs_ros.ros.camera_info import pinhole_camera_info
 from zipmvs_ros.ros.conversions import ns_to_stamp
 from zipmvs_ros.ros.images import rgb_to_image
 from zipmvs_ros.ros.poses import matrix_to_pose_stamped
-from ros_helpers import node_status, spin_until, start_node, stop_node
+from ros_helpers import node_args, node_status, spin_until, start_node, stop_node
 
 REPO = Path(__file__).resolve().parents[1]
 NS = "/faults"
@@ -41,15 +41,14 @@ FIRST_DEPTH_S = 60.0  # the first inference also builds the network's caches
 DEPTH_MAX = 1000.0
 STEP_NS = 200_000_000
 STALE_S = 1.5
-NODE_ARGS = [
-    "--ros-args", "-r", f"__ns:={NS}", "--params-file", str(REPO / "config" / "zipmvs.yaml"),
-    "-r", "image:=/fcam/image", "-r", "camera_info:=/fcam/info", "-r", "pose:=/fcam/pose",
-    "-p", "model.inference_hw:=[64,80]", "-p", "model.plan_image_hw:=[256,320]",
-    "-p", "diagnostics.silence_s:=1.0", "-p", "diagnostics.period_s:=0.2", "-p", "log_throttle_s:=0.3",
-    "-p", "sync.max_wait_s:=0.3", "-p", "input_qos.reliability:=reliable", "-p", f"depth.max:={DEPTH_MAX}",
-    "-p", f"diagnostics.stale_s:={STALE_S}",
-    "-p", "use_sim_time:=true",  # the probe drives /clock (only the clock-jump test publishes it)
-]
+NODE_ARGS = node_args(
+    NS, "/fcam/image", "/fcam/info", "/fcam/pose",
+    "model.inference_hw:=[64,80]", "model.plan_image_hw:=[256,320]",
+    "diagnostics.silence_s:=1.0", "diagnostics.period_s:=0.2", "log_throttle_s:=0.3",
+    "sync.max_wait_s:=0.3", "input_qos.reliability:=reliable", f"depth.max:={DEPTH_MAX}",
+    f"diagnostics.stale_s:={STALE_S}",
+    "use_sim_time:=true",  # the probe drives /clock (only the clock-jump test publishes it)
+)
 
 
 def offset(T: np.ndarray, xyz: tuple[float, float, float]) -> np.ndarray:

@@ -36,7 +36,7 @@ from zipmvs_ros.ros.conversions import ns_to_stamp, stamp_to_ns
 from zipmvs_ros.ros.images import image_to_array, image_to_depth, rgb_to_image
 from zipmvs_ros.ros.pointcloud import pointcloud2_to_xyz_rgb
 from zipmvs_ros.ros.poses import matrix_to_pose_stamped
-from ros_helpers import node_status, spin_until
+from ros_helpers import node_args, node_status, spin_until
 
 REPO = Path(__file__).resolve().parents[1]
 BAG = REPO / "bags" / "space_flyaround"
@@ -53,16 +53,15 @@ PROBE_DT_NS = 200_000_000
 MAX_MEDIAN_REL_ERROR = 0.30
 
 MAP_MAX_VOXELS = 3000
-NODE_ARGS = [
-    "--ros-args", "-r", f"__ns:={NS}", "--params-file", str(REPO / "config" / "zipmvs.yaml"),
-    "-r", "image:=/camera/image_raw", "-r", "camera_info:=/camera/camera_info", "-r", "pose:=/camera/pose",
-    "-p", f"model.inference_hw:=[{INFER_HW[0]},{INFER_HW[1]}]", "-p", "model.plan_image_hw:=[256,320]",
-    "-p", "depth.min:=60.0", "-p", "depth.max:=200.0", "-p", "input_qos.reliability:=reliable",
-    "-p", "output_qos.depth:=10", "-p", "diagnostics.period_s:=0.2", "-p", f"log_throttle_s:={THROTTLE_S}",
-    "-p", "sync.max_wait_s:=0.5", "-p", "use_sim_time:=true",
-    "-p", "map.enabled:=true", "-p", "map.voxel_size:=2.0", "-p", f"map.max_voxels:={MAP_MAX_VOXELS}",
-    "-p", "map.geo_depth:=0.05",
-]
+NODE_ARGS = node_args(
+    NS, "/camera/image_raw", "/camera/camera_info", "/camera/pose",
+    f"model.inference_hw:=[{INFER_HW[0]},{INFER_HW[1]}]", "model.plan_image_hw:=[256,320]",
+    "depth.min:=60.0", "depth.max:=200.0", "input_qos.reliability:=reliable",
+    "output_qos.depth:=10", "diagnostics.period_s:=0.2", f"log_throttle_s:={THROTTLE_S}",
+    "sync.max_wait_s:=0.5", "use_sim_time:=true",
+    "map.enabled:=true", "map.voxel_size:=2.0", f"map.max_voxels:={MAP_MAX_VOXELS}",
+    "map.geo_depth:=0.05",
+)
 
 
 def node_command(*extra: str) -> list[str]:

@@ -21,18 +21,17 @@ from zipmvs_ros.ros.camera_info import pinhole_camera_info
 from zipmvs_ros.ros.conversions import stamp_to_ns
 from zipmvs_ros.ros.images import rgb_to_image
 from zipmvs_ros.ros.poses import matrix_to_pose_stamped
-from ros_helpers import spin_until, start_node, stop_node
+from ros_helpers import node_args, spin_until, start_node, stop_node
 
 REPO = Path(__file__).resolve().parents[1]
 NS = "/ahead"
 WAIT_S = 2.0
 STEP_NS = 200_000_000
 NODE_ARGS = [
-    "--ros-args", "-r", f"__ns:={NS}", "--params-file", str(REPO / "config" / "zipmvs.yaml"),
-    "-r", "image:=/acam/image", "-r", "camera_info:=/acam/info", "-r", "pose:=/acam/pose",
-    "-p", "model.inference_hw:=[64,80]", "-p", "model.plan_image_hw:=[256,320]",
-    "-p", "input_qos.reliability:=reliable", "-p", "views.future_keyframes:=1",
-    "-p", f"views.future_wait_s:={WAIT_S}", "--log-level", "ahead.zipmvs_node:=debug",
+    *node_args(NS, "/acam/image", "/acam/info", "/acam/pose", "model.inference_hw:=[64,80]",
+               "model.plan_image_hw:=[256,320]", "input_qos.reliability:=reliable", "views.future_keyframes:=1",
+               f"views.future_wait_s:={WAIT_S}"),
+    "--log-level", "ahead.zipmvs_node:=debug",
 ]
 
 
@@ -69,9 +68,15 @@ def test_keyframes_wait_for_a_later_source_and_the_last_one_is_not_lost(tmp_path
             pub_image.publish(rgb_to_image(f.image, "rgb8", stamp, f.frame_id))
             spin_until(executor, lambda: False, 0.15)
         last_sent = time.monotonic()
-        log = lambda: log_path.read_text(errors="replace")  # noqa: E731
-        held = lambda: [int(k) for k in re.findall(r"keyframe (\d+) held for 1 later", log())]  # noqa: E731
-        released = lambda: [int(k) for k in re.findall(r"keyframe (\d+): buffer sources", log())]  # noqa: E731
+        def log() -> str:
+            return log_path.read_text(errors="replace")
+
+        def held() -> list[int]:
+            return [int(k) for k in re.findall(r"keyframe (\d+) held for 1 later", log())]
+
+        def released() -> list[int]:
+            return [int(k) for k in re.findall(r"keyframe (\d+): buffer sources", log())]
+
         # Every held keyframe is released, the last one too although no later keyframe comes, and
         # those with sources get their map.
         assert spin_until(executor, lambda: len(held()) >= 2 and sorted(released()) == sorted(held()) and

@@ -10,10 +10,6 @@ Each is checked in the node's log and in its /diagnostics counters.
 """
 from __future__ import annotations
 
-import os
-import signal
-import subprocess
-import sys
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -33,7 +29,7 @@ from zipmvs_ros.ros.camera_info import pinhole_camera_info
 from zipmvs_ros.ros.images import rgb_to_image
 from zipmvs_ros.ros.node_silence import SilenceFacts, SilenceMonitor, silence_reasons
 from zipmvs_ros.ros.poses import matrix_to_pose_stamped
-from ros_helpers import node_status, spin_until
+from ros_helpers import node_args, node_status, spin_until, start_node, stop_node
 
 REPO = Path(__file__).resolve().parents[1]
 NS = "/silence"
@@ -133,20 +129,18 @@ def silence_node(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Pro
     ctx = rclpy.Context()
     rclpy.init(context=ctx)
     log_path = tmp_path_factory.mktemp("silence") / "node.log"
-    cmd = [sys.executable, "-m", "zipmvs_ros.ros.node", "--ros-args", "-r", f"__ns:={NS}",
-           "--params-file", str(REPO / "config" / "zipmvs.yaml"),
-           "-r", "image:=/cam/image", "-r", "camera_info:=/cam/info", "-r", "pose:=/cam/pose",
-           "-p", "model.inference_hw:=[64,80]", "-p", "model.plan_image_hw:=[256,320]",
-           "-p", "diagnostics.silence_s:=1.0", "-p", "diagnostics.period_s:=0.2", "-p", "log_throttle_s:=0.3",
-           "-p", "sync.max_wait_s:=0.3", "-p", "input_qos.reliability:=reliable",
-           "-p", "depth.mode:=fixed", "-p", "depth.min:=40.0", "-p", "depth.max:=60.0",
-           # The saturation / collapse case below was built on the angle score's sources; with the
-           # buffer's (the default) the shipped weights answer this wrong fixed range with maps that
-           # neither pile up at 60 m nor lose their confidence (highest 0.496): a known gap of fixed
-           # mode, which has no triangulated median to check the map against (docs/node.md).
-           "-p", "views.selection:=score"]
-    with open(log_path, "wb") as log:
-        proc = subprocess.Popen(cmd, cwd=REPO, env=dict(os.environ), stdout=log, stderr=subprocess.STDOUT)
+    args = node_args(NS, "/cam/image", "/cam/info", "/cam/pose",
+                     "model.inference_hw:=[64,80]", "model.plan_image_hw:=[256,320]",
+                     "diagnostics.silence_s:=1.0", "diagnostics.period_s:=0.2", "log_throttle_s:=0.3",
+                     "sync.max_wait_s:=0.3", "input_qos.reliability:=reliable",
+                     "depth.mode:=fixed", "depth.min:=40.0", "depth.max:=60.0",
+                     # The saturation / collapse case below was built on the angle score's sources; with
+                     # the buffer's (the default) the shipped weights answer this wrong fixed range with
+                     # maps that neither pile up at 60 m nor lose their confidence (highest 0.496): a known
+                     # gap of fixed mode, which has no triangulated median to check the map against
+                     # (docs/node.md).
+                     "views.selection:=score")
+    proc = start_node(args, log_path)
     probe = Probe(ctx, read_frames(REPO / "bags" / "space_flyaround"))
     try:
         ok = probe.spin_until(lambda: proc.poll() is not None or (
@@ -158,13 +152,8 @@ def silence_node(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Pro
         probe.executor.shutdown()
         probe.node.destroy_node()
         rclpy.try_shutdown(context=ctx)
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGINT)
-            try:
-                proc.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-    assert proc.returncode == 0, log_path.read_text()[-3000:]
+        status = stop_node(proc)
+    assert status == 0, log_path.read_text()[-3000:]
 
 
 def _provoke(probe: Probe, log_path: Path, publish: Callable[[], None], needle: str,
