@@ -31,9 +31,14 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
+from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
-from zipmvs_ros.data.bags import POSE_TYPES
+import numpy as np
+
+from zipmvs_ros.core.frame import Frame
+from zipmvs_ros.data.bags import POSE_TYPES, write_sequence
 from zipmvs_ros.errors import ZipMVSError
 
 LOG = logging.getLogger(__name__)
@@ -106,7 +111,6 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: the synthetic scene generator is not available ({err})", file=sys.stderr)
         return 2
     from zipmvs_ros.core.poses import extrinsic_from_params
-    from zipmvs_ros.data.bags import write_sequence
 
     try:
         frames, depth_min, depth_max = render_sequence(
@@ -127,15 +131,22 @@ def main(argv: list[str] | None = None) -> int:
         if args.body_T_camera is not None:
             body_T_cam = extrinsic_from_params(args.body_T_camera[:3], args.body_T_camera[3:])
             info["body_T_camera"] = list(args.body_T_camera)
-        out = write_sequence(args.out, frames, info, overwrite=args.overwrite, compress=args.compress,
-                             image_format=args.compressed or "raw", pose_type=args.pose_type, body_T_cam=body_T_cam)
+        out, size_mb = _write(args, frames, info, body_T_cam)
     except ZipMVSError as err:
         print(f"error: {err}", file=sys.stderr)
         return 1
-    size_mb = sum(f.stat().st_size for f in out.iterdir()) / 1e6
     print(f"wrote {out}: {len(frames)} frames {args.size[0]}x{args.size[1]} at {args.hz:g} Hz, "
           f"depth {depth_min:.3f}..{depth_max:.3f}, {size_mb:.1f} MB")
     return 0
+
+
+def _write(args: argparse.Namespace, frames: Sequence[Frame], info: dict[str, Any],
+           body_T_cam: np.ndarray | None = None) -> tuple[Path, float]:
+    """Write ``frames`` as the bag ``args.out`` with the flags' image format, pose type and
+    compression; the bag folder and its size in MB."""
+    out = write_sequence(args.out, frames, info, overwrite=args.overwrite, compress=args.compress,
+                         image_format=args.compressed or "raw", pose_type=args.pose_type, body_T_cam=body_T_cam)
+    return out, sum(f.stat().st_size for f in out.iterdir()) / 1e6
 
 
 def _parse_positions(text: str | None, n_frames: int) -> list[int] | None:
@@ -152,7 +163,6 @@ def _parse_positions(text: str | None, n_frames: int) -> list[int] | None:
 
 def _sevenscenes_bag(args: argparse.Namespace) -> int:
     """Write a block of a 7-Scenes sequence as a camera stream (see the module docstring)."""
-    from zipmvs_ros.data.bags import write_sequence
     from zipmvs_ros.data.sevenscenes import heldback_positions, open_sequence, stream_frames
 
     try:
@@ -163,12 +173,10 @@ def _sevenscenes_bag(args: argparse.Namespace) -> int:
                 "sequence": seq.name, "positions": positions, "frame_numbers": [seq.numbers[p] for p in positions],
                 "frames": len(frames), "hz": args.hz, "size": list(frames[0].hw),
                 "image_format": args.compressed or "raw", "pose_type": args.pose_type}
-        out = write_sequence(args.out, frames, info, overwrite=args.overwrite, compress=args.compress,
-                             image_format=args.compressed or "raw", pose_type=args.pose_type)
+        out, size_mb = _write(args, frames, info)
     except ZipMVSError as err:
         print(f"error: {err}", file=sys.stderr)
         return 1
-    size_mb = sum(f.stat().st_size for f in out.iterdir()) / 1e6
     print(f"wrote {out}: {len(frames)} frames of {seq.name} (positions {positions[0]}..{positions[-1]}) "
           f"{frames[0].hw[0]}x{frames[0].hw[1]} at {args.hz:g} Hz, no depth, {size_mb:.1f} MB")
     return 0
