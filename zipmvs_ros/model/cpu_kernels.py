@@ -51,6 +51,7 @@ from pathlib import Path
 
 import torch
 
+from zipmvs_ros.errors import ConfigError
 from zipmvs_ros.model import onednn_fused
 
 LOGGER = logging.getLogger(__name__)
@@ -67,7 +68,7 @@ SOURCES = tuple(
         "view_weights.cpp",
     )
 )
-HEADERS = (CSRC / "target_clones.h", CSRC / "conv_rows.h", CSRC / "vec16.h")
+HEADERS = (CSRC / "target_clones.h", CSRC / "conv_rows.h", CSRC / "vec.h")
 LIBRARY_NAME = "zipmvs_cpu_kernels"
 # Portable flags: the build cache may be shared between machines (a container image), so no
 # -march=native (the GRU kernel carries its own AVX-512 / AVX2 clones, picked at load time).
@@ -75,6 +76,13 @@ LIBRARY_NAME = "zipmvs_cpu_kernels"
 # parallel_for is an inline OpenMP loop, serial when the extension is compiled without it (its
 # GOMP symbols resolve to the OpenMP runtime torch has already loaded).
 CFLAGS = ("-O3", "-ffp-contract=off", "-fopenmp")
+
+#: Environment variable that caps the x86 clones the kernels are built with (``auto`` or unset:
+#: every clone, the CPU's best runs). Like oneDNN's ``ONEDNN_MAX_CPU_ISA`` and ATen's
+#: ``ATEN_CPU_CAPABILITY``, it lets an AVX-512 machine run, test and time the AVX2 code.
+ISA_ENV = "ZIPMVS_CPU_ISA"
+#: The values of ``ISA_ENV``, each with its ``ZIPMVS_ISA_CAP`` (csrc/target_clones.h).
+ISA_CAPS = {"auto": 2, "avx512": 2, "avx2": 1, "baseline": 0}
 
 # platform.machine() of the architectures test/test_model_cpu_kernels.py passes on: x86-64 (the
 # AVX-512 / AVX2 / baseline clones) and aarch64 (NEON through the same vector code; checked under
@@ -122,13 +130,57 @@ def _ninja_on_path() -> Iterator[None]:
         os.environ["PATH"] = old
 
 
+def isa_cap() -> str:
+    """The clone cap asked for through ``ZIPMVS_CPU_ISA`` ("auto" when unset).
+
+    Raises:
+        ConfigError: the variable holds something other than a key of ``ISA_CAPS``.
+    """
+    value = os.environ.get(ISA_ENV, "").strip().lower() or "auto"
+    if value not in ISA_CAPS:
+        raise ConfigError(f"{ISA_ENV}={value!r}: use one of {', '.join(ISA_CAPS)} (or leave it unset)")
+    return value
+
+
+def build_flags() -> tuple[str, ...]:
+    """Compiler flags of the library: ``CFLAGS`` and the clone cap."""
+    return (*CFLAGS, f"-DZIPMVS_ISA_CAP={ISA_CAPS[isa_cap()]}")
+
+
+def cpu_flags() -> frozenset[str]:
+    """The CPU's feature flags from /proc/cpuinfo (empty where there is none)."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith(("flags", "Features")):
+                return frozenset(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return frozenset()
+
+
+def kernel_isa() -> str:
+    """The clone the kernels run on this machine under the cap: "avx512", "avx2" or "baseline"
+    on x86-64 (what GCC's clone resolver picks from the same CPU flags), else the machine
+    ("aarch64": one build, NEON through the vector code)."""
+    if platform.machine() not in ("x86_64", "AMD64"):
+        return platform.machine() or "unknown"
+    cap = ISA_CAPS[isa_cap()]
+    flags = cpu_flags()
+    if cap >= 2 and "avx512f" in flags:
+        return "avx512"
+    if cap >= 1 and "avx2" in flags:
+        return "avx2"
+    return "baseline"
+
+
 def library_name() -> str:
     """Build name with a digest of the sources and flags: two package versions on one machine
-    (or a process still running the old one) never share or rebuild each other's library."""
+    (or a process still running the old one) never share or rebuild each other's library, and
+    each clone cap has its own build."""
     digest = hashlib.sha256()
     for path in (*SOURCES, *HEADERS):
         digest.update(path.read_bytes())
-    digest.update(" ".join(CFLAGS).encode())
+    digest.update(" ".join(build_flags()).encode())
     return f"{LIBRARY_NAME}_{digest.hexdigest()[:12]}"
 
 
@@ -154,11 +206,11 @@ def load_cpu_kernels() -> CpuKernels | None:
             cpp_extension.load(
                 name=name,
                 sources=[str(p) for p in SOURCES],
-                extra_cflags=list(CFLAGS),
+                extra_cflags=list(build_flags()),
                 is_python_module=False,
                 verbose=False,
             )
-        LOGGER.info("fused CPU kernels ready in %.1f s", time.perf_counter() - t0)
+        LOGGER.info("fused CPU kernels ready in %.1f s (%s clones)", time.perf_counter() - t0, kernel_isa())
         ops = torch.ops.zipmvs
         return CpuKernels(
             ops.warp_group_correlation, ops.gds_gru, ops.gds_head, ops.one_channel_conv, ops.planar_conv, ops.view_weights

@@ -14,16 +14,16 @@
 // matrices), computed block by block so the state stays in cache instead of ~20 passes over
 // (rows, pixels) arrays per direction, and without the eager grid, grid_sample and re-layout
 // passes. exp is a Cephes-style polynomial (relative error ~2e-7) written as plain loops the
-// compiler vectorises; one clone per ISA is dispatched at load. With GCC, hidden sizes 8 and 16
-// run 16 pixels at a time with the whole state in vector registers (about 1.3x the block
-// arrays at 256 x 368, the same float operations). The last hidden state comes back as (hd, N)
+// compiler vectorises; one version per ISA is dispatched at load. With GCC, hidden sizes 8 and 16
+// run L pixels at a time (the ISA's vector width, vec.h) with the whole state in vector
+// registers (about 1.3x the block arrays at 256 x 368, the same float operations). The last hidden state comes back as (hd, N)
 // planes, what the fused depth head (gds_head.cpp) reads.
 #include <torch/library.h>
 #include <ATen/ATen.h>
 #include <ATen/Parallel.h>
 
 #include "target_clones.h"
-#include "vec16.h"
+#include "vec.h"
 
 #include <cstdint>
 #include <cstring>
@@ -88,10 +88,10 @@ inline void preactivation(float* a, const float* g, float w, const float* s, con
 #if defined(__GNUC__) && !defined(__clang__)
 #define ZIPMVS_GRU_IN_REGISTERS 1
 
-typedef int32_t IVec __attribute__((vector_size(kLanes * sizeof(int32_t))));
-
-// exp_block's operations on one vector of 16 lanes.
-__attribute__((always_inline)) inline Vec exp_vec(Vec v) {
+// exp_block's operations on one vector of L lanes.
+template <int L>
+__attribute__((always_inline)) inline VecL<L> exp_vec(VecL<L> v) {
+  typedef VecL<L> Vec;
   const Vec hi = Vec{} + 88.0f, lo = Vec{} - 87.0f;
   v = v > hi ? hi : v;
   v = v < lo ? lo : v;
@@ -105,52 +105,55 @@ __attribute__((always_inline)) inline Vec exp_vec(Vec v) {
   p = p * r + 4.1665795894e-2f;
   p = p * r + 1.6666665459e-1f;
   p = p * r + 5.0000001201e-1f;
-  const IVec bits = (__builtin_convertvector(fn, IVec) + 127) << 23;
+  const IVecL<L> bits = (__builtin_convertvector(fn, IVecL<L>) + 127) << 23;
   Vec scale;
   std::memcpy(&scale, &bits, sizeof(Vec));
   return (p * r2 + r + 1.0f) * scale;
 }
 
-__attribute__((always_inline)) inline Vec sigmoid_vec(Vec x) { return 1.0f / (1.0f + exp_vec(-x)); }
+template <int L>
+__attribute__((always_inline)) inline VecL<L> sigmoid_vec(VecL<L> x) { return 1.0f / (1.0f + exp_vec<L>(-x)); }
 
-__attribute__((always_inline)) inline Vec tanh_vec(Vec x) { return 1.0f - 2.0f / (exp_vec(2.0f * x) + 1.0f); }
+template <int L>
+__attribute__((always_inline)) inline VecL<L> tanh_vec(VecL<L> x) { return 1.0f - 2.0f / (exp_vec<L>(2.0f * x) + 1.0f); }
 
-// preactivation() for one gate row on 16 pixels whose state sits in registers.
-template <int HD>
-__attribute__((always_inline)) inline Vec preactivation_vec(const float* g, float w, const Vec& s, const float* w_row,
-                                                            const Vec* state) {
-  Vec a = Vec{};
+// preactivation() for one gate row on L pixels whose state sits in registers.
+template <int HD, int L>
+__attribute__((always_inline)) inline VecL<L> preactivation_vec(const float* g, float w, const VecL<L>& s,
+                                                                const float* w_row, const VecL<L>* state) {
+  VecL<L> a = VecL<L>{};
   for (int j = 0; j < HD; ++j) a += w_row[j] * state[j];
-  return (load(g) + w * s) + a;
+  return (load<L>(g) + w * s) + a;
 }
 
-// The GRU of gru_range on 16 pixels (global index p, offset q in the block's samples) with the
+// The GRU of gru_range on L pixels (global index p, offset q in the block's samples) with the
 // hidden state, gates and candidate held in vector registers (HD vectors each) instead of
 // block arrays: the same float operations in the same order, a fraction of the loads and stores.
-// Writes the last hidden state to out[i * n_pix + p .. + 15] (the (hd, N) rows).
-template <int HD>
+// Writes the last hidden state to out[i * n_pix + p .. + L - 1] (the (hd, N) rows).
+template <int HD, int L>
 __attribute__((always_inline)) inline void gru_group(const float* fx_init, const float* fx_gates, const float* w_init_d,
                                                      const float* w_gate_d, const float* w_zr, const float* w_c,
                                                      int64_t n_pix, int64_t p, const float (*samp)[kBlock], int q,
                                                      int64_t steps, float* out) {
+  typedef VecL<L> Vec;
   Vec h[HD], a[HD], c[HD];
-  const Vec s0 = load(samp[0] + q);
-  for (int i = 0; i < HD; ++i) h[i] = tanh_vec(load(fx_init + i * n_pix + p) + w_init_d[i] * s0);
+  const Vec s0 = load<L>(samp[0] + q);
+  for (int i = 0; i < HD; ++i) h[i] = tanh_vec<L>(load<L>(fx_init + i * n_pix + p) + w_init_d[i] * s0);
   for (int64_t t = 1; t < steps; ++t) {
-    const Vec st = load(samp[t] + q);
+    const Vec st = load<L>(samp[t] + q);
     // r, then r * h in the same registers.
     for (int i = 0; i < HD; ++i) {
       const int64_t row = HD + i;
-      a[i] = sigmoid_vec(preactivation_vec<HD>(fx_gates + row * n_pix + p, w_gate_d[row], st, w_zr + row * HD, h));
+      a[i] = sigmoid_vec<L>(preactivation_vec<HD, L>(fx_gates + row * n_pix + p, w_gate_d[row], st, w_zr + row * HD, h));
     }
     for (int i = 0; i < HD; ++i) a[i] = a[i] * h[i];
     for (int i = 0; i < HD; ++i) {
       const int64_t row = 2 * HD + i;
-      c[i] = tanh_vec(preactivation_vec<HD>(fx_gates + row * n_pix + p, w_gate_d[row], st, w_c + i * HD, a));
+      c[i] = tanh_vec<L>(preactivation_vec<HD, L>(fx_gates + row * n_pix + p, w_gate_d[row], st, w_c + i * HD, a));
     }
     // z from the old state (all of it before any update), then the update.
     for (int i = 0; i < HD; ++i) {
-      a[i] = sigmoid_vec(preactivation_vec<HD>(fx_gates + i * n_pix + p, w_gate_d[i], st, w_zr + i * HD, h));
+      a[i] = sigmoid_vec<L>(preactivation_vec<HD, L>(fx_gates + i * n_pix + p, w_gate_d[i], st, w_zr + i * HD, h));
     }
     for (int i = 0; i < HD; ++i) h[i] = h[i] + a[i] * (c[i] - h[i]);
   }
@@ -212,11 +215,15 @@ void sample_block(const float* __restrict depth, const float* __restrict outer, 
   }
 }
 
-ZIPMVS_CLONES
-void gru_range(const float* fx_init, const float* fx_gates, const float* w_init_d, const float* w_gate_d,
-               const float* w_zr, const float* w_c, const float* depth, const float* outer, const float* frac,
-               float nx, float ny, int64_t H, int64_t W, float* out, int64_t hd, int64_t steps, int64_t n_pix,
-               int64_t begin, int64_t end) {
+// The GRU over pixels begin .. end - 1 in blocks; whole blocks of hidden size 8 or 16 in groups of
+// L pixels held in registers (gru_group), the rest through the block arrays.
+template <int L>
+__attribute__((always_inline)) inline void gru_range_lanes(const float* fx_init, const float* fx_gates,
+                                                           const float* w_init_d, const float* w_gate_d,
+                                                           const float* w_zr, const float* w_c, const float* depth,
+                                                           const float* outer, const float* frac, float nx, float ny,
+                                                           int64_t H, int64_t W, float* out, int64_t hd,
+                                                           int64_t steps, int64_t n_pix, int64_t begin, int64_t end) {
   float samp[kMaxSteps][kBlock];
   float h[kMaxHidden][kBlock];
   float zr[2 * kMaxHidden][kBlock];
@@ -227,11 +234,11 @@ void gru_range(const float* fx_init, const float* fx_gates, const float* w_init_
     sample_block(depth, outer, frac, steps, H, W, nx, ny, p0, nb, samp);
 #ifdef ZIPMVS_GRU_IN_REGISTERS
     if (nb == kBlock && (hd == 8 || hd == 16)) {
-      for (int q = 0; q < kBlock; q += kLanes) {
+      for (int q = 0; q < kBlock; q += L) {
         if (hd == 8) {
-          gru_group<8>(fx_init, fx_gates, w_init_d, w_gate_d, w_zr, w_c, n_pix, p0 + q, samp, q, steps, out);
+          gru_group<8, L>(fx_init, fx_gates, w_init_d, w_gate_d, w_zr, w_c, n_pix, p0 + q, samp, q, steps, out);
         } else {
-          gru_group<16>(fx_init, fx_gates, w_init_d, w_gate_d, w_zr, w_c, n_pix, p0 + q, samp, q, steps, out);
+          gru_group<16, L>(fx_init, fx_gates, w_init_d, w_gate_d, w_zr, w_c, n_pix, p0 + q, samp, q, steps, out);
         }
       }
       continue;
@@ -263,6 +270,14 @@ void gru_range(const float* fx_init, const float* fx_gates, const float* w_init_
     for (int64_t i = 0; i < hd; ++i) std::memcpy(out + i * n_pix + p0, h[i], sizeof(float) * nb);
   }
 }
+
+ZIPMVS_LANE_VERSIONS(gru_range,
+                     (const float* fx_init, const float* fx_gates, const float* w_init_d, const float* w_gate_d,
+                      const float* w_zr, const float* w_c, const float* depth, const float* outer, const float* frac,
+                      float nx, float ny, int64_t H, int64_t W, float* out, int64_t hd, int64_t steps, int64_t n_pix,
+                      int64_t begin, int64_t end),
+                     gru_range_lanes<L>(fx_init, fx_gates, w_init_d, w_gate_d, w_zr, w_c, depth, outer, frac, nx, ny,
+                                        H, W, out, hd, steps, n_pix, begin, end))
 
 // fx_init (hd, N), fx_gates (3hd, N), w_init_d (hd), w_gate_d (3hd), w_zr (2hd, hd), w_c (hd, hd);
 // depth (B, H, W) normalised inverse depth, outer (B, 2, H, W) the outermost sample's offset

@@ -2,7 +2,7 @@
 // + ReLU, 1x1 conv (8 -> 8) + ReLU, 1x1 conv (8 -> 2), from the GRU's last hidden state as (hd, B,
 // H, W) planes (what gds_gru returns) to the (B, 2, H, W) output the selection reads. oneDNN ran
 // these as three calls with 8-channel maps written and read in between plus a layout copy;
-// here the lanes run along x (16 pixels), the 8 intermediate channels stay in vector registers
+// here the lanes run along x (L pixels, the ISA's vector width), the 8 intermediate channels stay in vector registers
 // and only the two output planes are written:
 //   a[o]  = relu(b1[o] + sum over c, valid (ky), kx of W1[o, c, ky, kx] * h[c, y+ky-1, x+kx-1])
 //   m[k]  = relu(b2[k] + sum_o W2[k, o] a[o])
@@ -14,7 +14,7 @@
 #include <ATen/Parallel.h>
 
 #include "target_clones.h"
-#include "vec16.h"
+#include "vec.h"
 
 #include <cstdint>
 #include <cstring>
@@ -35,53 +35,54 @@ struct HeadWeights {
   const float* b3;  // (kOut)
 };
 
-// 16 output pixels from the valid source rows: rows[i] is channel 0 of the source row with
-// kernel row kys[i], channel c at + c * plane; readable for x in [x0 - 1, x0 + 16].
-template <int C>
+// L output pixels from the valid source rows: rows[i] is channel 0 of the source row with
+// kernel row kys[i], channel c at + c * plane; readable for x in [x0 - 1, x0 + L].
+template <int C, int L>
 __attribute__((always_inline)) inline void head_chunk(const float* const* rows, const int* kys, int n, int64_t plane,
-                                                      int64_t x0, const HeadWeights& wt, Vec* out) {
-  Vec a[kMid];
-  for (int o = 0; o < kMid; ++o) a[o] = Vec{} + wt.b1[o];
+                                                      int64_t x0, const HeadWeights& wt, VecL<L>* out) {
+  typedef VecL<L> V;
+  V a[kMid];
+  for (int o = 0; o < kMid; ++o) a[o] = V{} + wt.b1[o];
   for (int i = 0; i < n; ++i) {
     for (int kx = 0; kx < 3; ++kx) {
       const float* w = wt.w1 + (kys[i] * 3 + kx) * C * kMid;
       for (int c = 0; c < C; ++c) {
-        const Vec v = load(rows[i] + c * plane + x0 - 1 + kx);
+        const V v = load<L>(rows[i] + c * plane + x0 - 1 + kx);
         for (int o = 0; o < kMid; ++o) a[o] += w[c * kMid + o] * v;
       }
     }
   }
-  for (int o = 0; o < kMid; ++o) a[o] = a[o] > 0.0f ? a[o] : Vec{};
-  Vec m[kMid];
+  for (int o = 0; o < kMid; ++o) a[o] = relu(a[o]);
+  V m[kMid];
   for (int k = 0; k < kMid; ++k) {
-    Vec s = Vec{} + wt.b2[k];
+    V s = V{} + wt.b2[k];
     for (int o = 0; o < kMid; ++o) s += wt.w2[k * kMid + o] * a[o];
-    m[k] = s > 0.0f ? s : Vec{};
+    m[k] = relu(s);
   }
   for (int j = 0; j < kOut; ++j) {
-    Vec s = Vec{} + wt.b3[j];
+    V s = V{} + wt.b3[j];
     for (int k = 0; k < kMid; ++k) s += wt.w3[j * kMid + k] * m[k];
     out[j] = s;
   }
 }
 
 // One output row of W pixels: out0 / out1 the rows of the two output planes.
-template <int C>
+template <int C, int L>
 __attribute__((always_inline)) inline void head_row(const float* const* rows, const int* kys, int n, int64_t plane,
                                                     int64_t W, const HeadWeights& wt, float* out0, float* out1) {
-  float edge[3][C][kLanes + 2];
+  float edge[3][C][L + 2];
   const float* local[3];
-  Vec res[kOut];
-  float part[kOut][kLanes];
-  for (int64_t x0 = 0; x0 < W; x0 += kLanes) {
-    const int m = static_cast<int>(W - x0 < kLanes ? W - x0 : kLanes);
-    if (x0 >= 1 && x0 + kLanes + 1 <= W) {
-      head_chunk<C>(rows, kys, n, plane, x0, wt, res);
+  VecL<L> res[kOut];
+  float part[kOut][L];
+  for (int64_t x0 = 0; x0 < W; x0 += L) {
+    const int m = static_cast<int>(W - x0 < L ? W - x0 : L);
+    if (x0 >= 1 && x0 + L + 1 <= W) {
+      head_chunk<C, L>(rows, kys, n, plane, x0, wt, res);
     } else {
-      pad_border_chunk<C>(rows, n, plane, x0, W, edge, local);  // a chunk at an image border
-      head_chunk<C>(local, kys, n, kLanes + 2, 1, wt, res);
+      pad_border_chunk<C, L>(rows, n, plane, x0, W, edge, local);  // a chunk at an image border
+      head_chunk<C, L>(local, kys, n, L + 2, 1, wt, res);
     }
-    if (m == kLanes) {
+    if (m == L) {
       store(out0 + x0, res[0]);
       store(out1 + x0, res[1]);
     } else {
@@ -93,17 +94,15 @@ __attribute__((always_inline)) inline void head_row(const float* const* rows, co
   }
 }
 
-ZIPMVS_CLONES
-void head_rows_8(const float* const* rows, const int* kys, int n, int64_t plane, int64_t W, const HeadWeights& wt,
-                 float* out0, float* out1) {
-  head_row<8>(rows, kys, n, plane, W, wt, out0, out1);
-}
+ZIPMVS_LANE_VERSIONS(head_rows_8,
+                     (const float* const* rows, const int* kys, int n, int64_t plane, int64_t W, const HeadWeights& wt,
+                      float* out0, float* out1),
+                     head_row<8, L>(rows, kys, n, plane, W, wt, out0, out1))
 
-ZIPMVS_CLONES
-void head_rows_16(const float* const* rows, const int* kys, int n, int64_t plane, int64_t W, const HeadWeights& wt,
-                  float* out0, float* out1) {
-  head_row<16>(rows, kys, n, plane, W, wt, out0, out1);
-}
+ZIPMVS_LANE_VERSIONS(head_rows_16,
+                     (const float* const* rows, const int* kys, int n, int64_t plane, int64_t W, const HeadWeights& wt,
+                      float* out0, float* out1),
+                     head_row<16, L>(rows, kys, n, plane, W, wt, out0, out1))
 
 // hidden (C, B, H, W) contiguous, C 8 or 16; w1 (3, 3, C, 8), b1 (8), w2 (8, 8), b2 (8), w3 (2, 8),
 // b3 (2), all contiguous. Returns (B, 2, H, W).

@@ -6,9 +6,9 @@
 // the refinement's depth branch (~9 GMAC/s in oneDNN on this project's Xeon, which also leaves
 // the output in the plain layout the next layers copy), and the full-resolution layers of the
 // pyramid's stem and of the refinement (3 -> 8 and 8 -> 8, ~45 GMAC/s in oneDNN, half its rate
-// on 16+ channels). Here the lanes run along x: each output row is computed in chunks of 16
-// voxels, one accumulator vector per output channel,
-//   acc[o] += W[kd, ky, kx, c, o] * x[c, d+kd-1, y+ky-1, x0+kx-1 .. x0+kx+14]
+// on 16+ channels). Here the lanes run along x: each output row is computed in chunks of L
+// voxels (the ISA's vector width, vec.h), one accumulator vector per output channel,
+//   acc[o] += W[kd, ky, kx, c, o] * x[c, d+kd-1, y+ky-1, x0+kx-1 .. x0+kx+L-2]
 // over the valid source rows (kd, ky), the input channels and the three kx taps; then the
 // residual (de-interleaved from channels-last), ReLU, and whole-vector stores (planes) or a
 // perfect-shuffle interleave (channels-last). The sum runs in a different order from oneDNN's
@@ -19,7 +19,7 @@
 
 #include "conv_rows.h"
 #include "target_clones.h"
-#include "vec16.h"
+#include "vec.h"
 
 #include <cstdint>
 #include <cstring>
@@ -39,53 +39,53 @@ struct Output {
   int64_t plane;          // planes: the output's channel stride
 };
 
-// One chunk of 16 output voxels starting at x0 from the valid source rows into acc (one vector
+// One chunk of L output voxels starting at x0 from the valid source rows into acc (one vector
 // per output channel). src[i] is channel 0 of a source row, channel c at + c * plane, readable
-// for x in [x0 - 1, x0 + 16]; taps[i] holds the row's weights laid out (kx, c, o).
-template <int CI, int CO>
+// for x in [x0 - 1, x0 + L]; taps[i] holds the row's weights laid out (kx, c, o).
+template <int CI, int CO, int L>
 __attribute__((always_inline)) inline void chunk(const float* const* src, const float* const* taps, int n, int64_t plane,
-                                                 int64_t x0, const float* bias, Vec* acc) {
-  for (int o = 0; o < CO; ++o) acc[o] = Vec{} + bias[o];
+                                                 int64_t x0, const float* bias, VecL<L>* acc) {
+  for (int o = 0; o < CO; ++o) acc[o] = VecL<L>{} + bias[o];
   for (int i = 0; i < n; ++i) {
     for (int kx = 0; kx < 3; ++kx) {
       const float* w = taps[i] + kx * CI * CO;
       for (int c = 0; c < CI; ++c) {
-        const Vec v = load(src[i] + c * plane + x0 - 1 + kx);
+        const VecL<L> v = load<L>(src[i] + c * plane + x0 - 1 + kx);
         for (int o = 0; o < CO; ++o) acc[o] += w[c * CO + o] * v;
       }
     }
   }
 }
 
-// Residual, ReLU and the store of a chunk's m voxels (m < 16 at the row's end).
-template <int CO>
-__attribute__((always_inline)) inline void finish(Vec* acc, const Output& o, int64_t x0, int m) {
-  float part[CO * kLanes];
+// Residual, ReLU and the store of a chunk's m voxels (m < L at the row's end).
+template <int CO, int L>
+__attribute__((always_inline)) inline void finish(VecL<L>* acc, const Output& o, int64_t x0, int m) {
+  float part[CO * L];
   if (o.residual != nullptr) {
-    Vec res[CO];
+    VecL<L> res[CO];
     const float* r = o.residual + x0 * CO;
-    if (m < kLanes) {
+    if (m < L) {
       std::memset(part, 0, sizeof(part));
       std::memcpy(part, r, sizeof(float) * m * CO);
       r = part;
     }
-    load_deinterleaved<CO>(r, res);
+    load_deinterleaved<CO, L>(r, res);
     for (int c = 0; c < CO; ++c) acc[c] += res[c];
   }
   if (o.relu) {
-    for (int c = 0; c < CO; ++c) acc[c] = acc[c] > 0.0f ? acc[c] : Vec{};
+    for (int c = 0; c < CO; ++c) acc[c] = relu(acc[c]);
   }
   if (o.channels_last) {
-    if (m == kLanes) {
-      store_interleaved<CO>(acc, o.out + x0 * CO);
+    if (m == L) {
+      store_interleaved<CO, L>(acc, o.out + x0 * CO);
     } else {
-      store_interleaved<CO>(acc, part);
+      store_interleaved<CO, L>(acc, part);
       std::memcpy(o.out + x0 * CO, part, sizeof(float) * m * CO);
     }
     return;
   }
   for (int c = 0; c < CO; ++c) {
-    if (m == kLanes) {
+    if (m == L) {
       store(o.out + c * o.plane + x0, acc[c]);
     } else {
       store(part, acc[c]);
@@ -95,31 +95,31 @@ __attribute__((always_inline)) inline void finish(Vec* acc, const Output& o, int
 }
 
 // One output row of W voxels from its valid source rows.
-template <int CI, int CO>
+template <int CI, int CO, int L>
 __attribute__((always_inline)) inline void row_kernel(const float* const* rows, const float* const* taps, int n,
                                                       int64_t plane, int64_t W, const Output& o) {
-  Vec acc[CO];
-  float edge[kMaxSourceRows][CI][kLanes + 2];
+  VecL<L> acc[CO];
+  float edge[kMaxSourceRows][CI][L + 2];
   const float* local[kMaxSourceRows];
-  for (int64_t x0 = 0; x0 < W; x0 += kLanes) {
-    const int m = static_cast<int>(W - x0 < kLanes ? W - x0 : kLanes);
-    if (x0 >= 1 && x0 + kLanes + 1 <= W) {
-      chunk<CI, CO>(rows, taps, n, plane, x0, o.bias, acc);
+  for (int64_t x0 = 0; x0 < W; x0 += L) {
+    const int m = static_cast<int>(W - x0 < L ? W - x0 : L);
+    if (x0 >= 1 && x0 + L + 1 <= W) {
+      chunk<CI, CO, L>(rows, taps, n, plane, x0, o.bias, acc);
     } else {
-      pad_border_chunk<CI>(rows, n, plane, x0, W, edge, local);  // a chunk at an image border
-      chunk<CI, CO>(local, taps, n, kLanes + 2, 1, o.bias, acc);
+      pad_border_chunk<CI, L>(rows, n, plane, x0, W, edge, local);  // a chunk at an image border
+      chunk<CI, CO, L>(local, taps, n, L + 2, 1, o.bias, acc);
     }
-    finish<CO>(acc, o, x0, m);
+    finish<CO, L>(acc, o, x0, m);
   }
 }
 
 typedef void (*RowFn)(const float* const*, const float* const*, int, int64_t, int64_t, const Output&);
 
-#define ZIPMVS_ROWS(CI, CO)                                                                             \
-  ZIPMVS_CLONES void rows_##CI##_##CO(const float* const* rows, const float* const* taps, int n, int64_t plane, \
-                                      int64_t W, const Output& o) {                                     \
-    row_kernel<CI, CO>(rows, taps, n, plane, W, o);                                                     \
-  }
+#define ZIPMVS_ROWS(CI, CO)                                                                                   \
+  ZIPMVS_LANE_VERSIONS(rows_##CI##_##CO,                                                                      \
+                       (const float* const* rows, const float* const* taps, int n, int64_t plane, int64_t W, \
+                        const Output& o),                                                                    \
+                       row_kernel<CI, CO, L>(rows, taps, n, plane, W, o))
 ZIPMVS_ROWS(1, 8)
 ZIPMVS_ROWS(1, 16)
 ZIPMVS_ROWS(3, 8)
