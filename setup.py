@@ -54,6 +54,7 @@ setup(
             "zipmvs-bench-node = zipmvs_ros.tools.bench_node:main",
             "zipmvs-bench-ray = zipmvs_ros.tools.bench_ray:main",
             "zipmvs-bench-train = zipmvs_ros.tools.bench_train:main",
+            "zipmvs-bench-trees = zipmvs_ros.tools.bench_trees:main",
             "zipmvs-train = zipmvs_ros.tools.train:main",
             "zipmvs-record-run = zipmvs_ros.tools.record_run:main",
             "zipmvs-gpu-suite = zipmvs_ros.tools.gpu_suite:main",

@@ -5,7 +5,8 @@ import json
 from pathlib import Path
 
 from zipmvs_ros.tools import bench
-from zipmvs_ros.tools.bench import cpu_model_name, markdown_table
+from zipmvs_ros.tools.bench import markdown_table
+from zipmvs_ros.tools.machine import cpu_model_name
 
 
 def test_cpu_model_name_matches_cpuinfo() -> None:

@@ -17,10 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import os
-import platform
 import statistics
-import subprocess
 import time
 from pathlib import Path
 from typing import Any, Callable
@@ -49,6 +46,7 @@ from zipmvs_ros.model.export import ExportSpec
 from zipmvs_ros.model.inference import predict
 from zipmvs_ros.model.zipmvs import ZipMVS
 from zipmvs_ros.tools.cli_common import fail, parse_int_list, setup_logging
+from zipmvs_ros.tools.machine import cpu_model_name, isa_record
 from zipmvs_ros.core.heap import retain_freed_memory
 
 LOG = logging.getLogger("zipmvs.bench")
@@ -182,7 +180,7 @@ def bench_one(
         "height": hw[0], "width": hw[1], "views": views, "dtype": dtype, "device": str(device), "backend": backend,
         "mode": "pipeline" if args.pipeline else "network", "source_features": model.config.source_features,
         "latency_s": statistics.median(times), "latency_min_s": min(times), "latency_max_s": max(times),
-        "repeat": args.repeat, "cpu": cpu_model_name(), "torch_threads": torch.get_num_threads(),
+        "repeat": args.repeat, "cpu": cpu_model_name(), "isa": isa_record(), "torch_threads": torch.get_num_threads(),
         "cpu_kernels": kernels,
     })
     if backend != "onnxruntime" and not args.no_memory:
@@ -194,25 +192,6 @@ def bench_one(
         if "peak_mb" in record:
             record["prediction_error"] = relative_error(record["predicted_mb"], record["peak_mb"])
     return record
-
-
-def cpu_model_name() -> str:
-    """The CPU's model name (/proc/cpuinfo, else lscpu, else the platform string) and core count."""
-    name = ""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                name = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    if not name:
-        try:
-            out = subprocess.run(["lscpu"], capture_output=True, text=True, timeout=10, check=False).stdout
-            name = next((ln.split(":", 1)[1].strip() for ln in out.splitlines() if ln.startswith("Model name")), "")
-        except (OSError, subprocess.SubprocessError):
-            pass
-    return f"{name or platform.processor() or platform.machine()}, {os.cpu_count()} cores"
 
 
 def hardware(device: torch.device) -> str:
