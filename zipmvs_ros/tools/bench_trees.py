@@ -5,7 +5,8 @@ Each tree (this checkout, an older commit's worktree, ...) gets a warm worker pr
 round (the first tree to go rotates each round), for one ``DepthEstimator.estimate`` of a case,
 and takes each tree's time over the first tree's pair by pair: the ratio holds while a shared
 host's speed drifts. At the end every tree's last depth map is compared with the first tree's
-(share of pixels within 0.5 %).
+(share of pixels within 0.5 %). A tree given with --eager-tree runs with the fused kernels off
+(``DepthEstimator(cpu_kernels=False)``), the reference the kernels' depth must match.
 
 Cases (real photographs, the issue's two sizes):
   sevenscenes  7-Scenes frame at position 100 with its 4 best spread sources, 512x640, N = 5
@@ -62,6 +63,8 @@ def build_parser() -> argparse.ArgumentParser:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--tree", action="append", required=True, metavar="NAME=PATH",
                    help="a source tree to time (its root, holding zipmvs_ros/); the first is the reference of the ratios")
+    p.add_argument("--eager-tree", action="append", default=[], metavar="NAME=PATH",
+                   help="a tree timed with the fused kernels off (after the --tree ones)")
     p.add_argument("--sevenscenes", type=Path, default=None, help="7-Scenes sequence folder: times the sevenscenes case")
     p.add_argument("--middlebury", type=Path, default=None, help="Middlebury stereo folder with Playroom: times the playroom case")
     p.add_argument("--weights", type=Path, default=None, help="checkpoint every tree loads (default: this tree's shipped weights)")
@@ -117,11 +120,12 @@ def write_cases(cases: list[Case], path: Path) -> None:
 class Worker:
     """One tree's warm process."""
 
-    def __init__(self, name: str, tree: Path, cases: Path, weights: Path, threads: int, heap: bool,
+    def __init__(self, name: str, tree: Path, eager: bool, cases: Path, weights: Path, threads: int, heap: bool,
                  env: dict[str, str]) -> None:
         self.name = name
         self.process = subprocess.Popen(
-            [sys.executable, str(WORKER), str(tree), str(cases), str(weights), str(threads), "1" if heap else "0"],
+            [sys.executable, str(WORKER), str(tree), str(cases), str(weights), str(threads), "1" if heap else "0",
+             "1" if eager else "0"],
             stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env,
         )
         self.ready = self._reply()
@@ -152,13 +156,13 @@ class Worker:
 
 
 @contextlib.contextmanager
-def workers(trees: list[tuple[str, Path]], cases: Path, weights: Path, threads: int, heap: bool,
+def workers(trees: list[tuple[str, Path, bool]], cases: Path, weights: Path, threads: int, heap: bool,
             env: dict[str, str]) -> Iterator[list[Worker]]:
-    """A started worker per tree, closed on exit."""
+    """A started worker per (name, tree, eager), closed on exit."""
     started: list[Worker] = []
     try:
-        for name, tree in trees:
-            started.append(Worker(name, tree, cases, weights, threads, heap, env))
+        for name, tree, eager in trees:
+            started.append(Worker(name, tree, eager, cases, weights, threads, heap, env))
         yield started
     finally:
         for worker in started:
@@ -190,8 +194,12 @@ def summarise(times: dict[str, dict[str, list[float]]], names: list[str]) -> dic
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
-    trees = [(name, Path(path).resolve()) for name, path in parse_pairs(args.tree, "--tree")]
-    for name, tree in trees:
+    trees = [(name, Path(path).resolve(), False) for name, path in parse_pairs(args.tree, "--tree")]
+    trees += [(name, Path(path).resolve(), True) for name, path in parse_pairs(args.eager_tree, "--eager-tree")]
+    names = [name for name, _, _ in trees]
+    if len(set(names)) != len(names):
+        raise InputError(f"tree names must differ: {names}")
+    for name, tree, _ in trees:
         if not (tree / "zipmvs_ros" / "core" / "pipeline.py").is_file():
             raise InputError(f"--tree {name}={tree}: no zipmvs_ros/core/pipeline.py there")
     if args.rounds < 1 or args.warmup < 0 or args.threads < 1:
@@ -200,7 +208,6 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     env = dict(os.environ)
     env.update(parse_pairs(args.env, "--env"))
     cases = load_cases(args.sevenscenes, args.middlebury)
-    names = [name for name, _ in trees]
     times: dict[str, dict[str, list[float]]] = {c.name: {n: [] for n in names} for c in cases}
     with tempfile.TemporaryDirectory() as folder:
         case_file = Path(folder) / "cases.npz"
@@ -223,7 +230,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 worker.ask(f"save {path}")
                 with np.load(path) as data:
                     depths[worker.name] = {k: data[k] for k in data.files}
-            packages = {w.name: w.ready.get("ready") for w in started}
+            packages = {w.name: w.ready for w in started}
     summary = summarise(times, names)
     for case in summary:
         for name in names:
@@ -237,6 +244,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         os.environ.update(saved)
     return {"cpu": cpu_model_name(), "isa": isa, "threads": args.threads, "rounds": args.rounds,
             "heap": not args.no_heap, "env": dict(parse_pairs(args.env, "--env")), "packages": packages,
+            "trees": {name: {"path": str(tree), "eager": eager} for name, tree, eager in trees},
             "cases": summary}
 
 

@@ -1,9 +1,9 @@
 """The worker process of ``zipmvs-bench-trees``: runs ``DepthEstimator.estimate`` of one source tree.
 
-Started as a script (``python tree_worker.py TREE CASES.npz WEIGHTS THREADS HEAP``) so that the
+Started as a script (``python tree_worker.py TREE CASES.npz WEIGHTS THREADS HEAP EAGER``) so that the
 package it imports is the one in TREE, which may be an older checkout: it uses only APIs that have
 stood since the first timed tree (``Frame``, ``DepthEstimator.from_weights(..., inference_hw=)``,
-``estimate``, ``core.heap``). It reads one case name a line on stdin, answers one JSON line on
+``estimate``, ``core.heap``; with EAGER 1 ``cpu_kernels=False``). It reads one case name a line on stdin, answers one JSON line on
 stdout ({"case", "seconds"}), and on "save PATH" writes each case's last depth map to PATH (npz).
 """
 from __future__ import annotations
@@ -26,7 +26,7 @@ def _frames(cases: dict, name: str, frame_cls: type) -> tuple[list, float, float
 
 
 def main(argv: list[str]) -> int:
-    tree, cases_path, weights, threads, heap = argv[1], argv[2], argv[3], int(argv[4]), argv[5] == "1"
+    tree, cases_path, weights, threads, heap, eager = argv[1], argv[2], argv[3], int(argv[4]), argv[5] == "1", argv[6] == "1"
     # The script's own folder (this tree's tools/) must not shadow anything; the tree goes first.
     sys.path[:] = [tree] + [p for p in sys.path[1:] if p != tree]
     import numpy as np
@@ -45,7 +45,7 @@ def main(argv: list[str]) -> int:
         cases = {k: data[k] for k in data.files}
     estimators: dict[tuple[int, int], DepthEstimator] = {}
     last: dict[str, np.ndarray] = {}
-    print(json.dumps({"ready": zipmvs_ros.__file__}), flush=True)
+    print(json.dumps({"ready": zipmvs_ros.__file__, "aten": torch.backends.cpu.get_cpu_capability()}), flush=True)
     for line in sys.stdin:
         request = line.strip()
         if not request:
@@ -56,7 +56,8 @@ def main(argv: list[str]) -> int:
             continue
         frames, d_min, d_max, hw = _frames(cases, request, Frame)
         if hw not in estimators:
-            estimators[hw] = DepthEstimator.from_weights(weights, inference_hw=hw)
+            options = {"cpu_kernels": False} if eager else {}
+            estimators[hw] = DepthEstimator.from_weights(weights, inference_hw=hw, **options)
         t0 = time.perf_counter()
         result = estimators[hw].estimate(frames[0], frames[1:], d_min, d_max)
         seconds = time.perf_counter() - t0
