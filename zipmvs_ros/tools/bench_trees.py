@@ -9,7 +9,7 @@ host's speed drifts. At the end every tree's last depth map is compared with the
 (``DepthEstimator(cpu_kernels=False)``), the reference the kernels' depth must match.
 
 Cases (real photographs, the issue's two sizes):
-  sevenscenes  7-Scenes frame at position 100 with its 4 best spread sources, 512x640, N = 5
+  sevenscenes  7-Scenes frame at position 100 (000200) with its 4 best spread sources, 512x640, N = 5
   playroom     Middlebury Playroom stereo pair, 512x736, N = 2
 
     zipmvs-bench-trees --tree d461594=../trees/d461594 --tree now=. \\
