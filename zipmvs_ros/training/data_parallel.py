@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import logging
 import os
+import sys
 import tempfile
 from datetime import timedelta
 from pathlib import Path
@@ -105,8 +106,17 @@ def _entry(rank_id: int, world: int, rendezvous: str, fn: Callable[..., Any], ar
     init_group(rank_id, world, Path(rendezvous))
     try:
         fn(rank_id, *args)
+        dist.barrier()  # the ranks leave together
     finally:
         dist.destroy_process_group()
+    # gloo's worker threads may still be releasing their last work (tensors with Python
+    # references) while the interpreter finalises; that decref takes the GIL of a dying
+    # interpreter and the process aborts (std::terminate, seen in ~1 of 10 two-rank runs). The
+    # rank's work is written and logged: leave without finalising.
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(0)
 
 
 def launch(fn: Callable[..., Any], world: int, args: tuple = ()) -> None:
