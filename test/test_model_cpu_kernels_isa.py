@@ -55,6 +55,7 @@ def test_kernel_isa_is_the_capped_best_the_cpu_has(monkeypatch: pytest.MonkeyPat
     assert ck.kernel_isa() == ("avx512" if "avx512f" in flags else "avx2" if "avx2" in flags else "baseline")
     monkeypatch.setenv(ck.ISA_ENV, "baseline")
     assert ck.kernel_isa() == "baseline"
+    assert ck.kernel_isa({ck.ISA_ENV: "avx2"}) == ("avx2" if "avx2" in flags else "baseline")  # another environment
 
 
 @pytest.mark.skipif(not X86, reason="the ISA levels are x86's")

@@ -54,3 +54,4 @@ def test_kernels_and_eager_trees_time_the_same_estimate(tmp_path: Path, shared_d
     assert rows["eager"]["seconds_median"] > 0 and rows["eager"]["depth_within_0.5%"] >= 0.999
     assert result["trees"]["eager"]["eager"] is True and result["trees"]["kernels"]["eager"] is False
     assert all(Path(p["ready"]).is_relative_to(REPO) for p in result["packages"].values())
+    assert result["isa"]["aten"] == result["packages"]["kernels"]["aten"] != ""

@@ -45,7 +45,7 @@ import shutil
 import subprocess
 import sys
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -130,13 +130,14 @@ def _ninja_on_path() -> Iterator[None]:
         os.environ["PATH"] = old
 
 
-def isa_cap() -> str:
-    """The clone cap asked for through ``ZIPMVS_CPU_ISA`` ("auto" when unset).
+def isa_cap(environ: Mapping[str, str] | None = None) -> str:
+    """The clone cap asked for through ``ZIPMVS_CPU_ISA`` in ``environ`` (default: this process's
+    environment); "auto" when unset.
 
     Raises:
         ConfigError: the variable holds something other than a key of ``ISA_CAPS``.
     """
-    value = os.environ.get(ISA_ENV, "").strip().lower() or "auto"
+    value = (os.environ if environ is None else environ).get(ISA_ENV, "").strip().lower() or "auto"
     if value not in ISA_CAPS:
         raise ConfigError(f"{ISA_ENV}={value!r}: use one of {', '.join(ISA_CAPS)} (or leave it unset)")
     return value
@@ -158,13 +159,13 @@ def cpu_flags() -> frozenset[str]:
     return frozenset()
 
 
-def kernel_isa() -> str:
-    """The clone the kernels run on this machine under the cap: "avx512", "avx2" or "baseline"
-    on x86-64 (what GCC's clone resolver picks from the same CPU flags), else the machine
-    ("aarch64": one build, NEON through the vector code)."""
+def kernel_isa(environ: Mapping[str, str] | None = None) -> str:
+    """The version the kernels run on this machine under the cap of ``environ`` (default: this
+    process's environment): "avx512", "avx2" or "baseline" on x86-64 (what GCC's resolver picks
+    from the same CPU flags), else the machine ("aarch64": one build, NEON through the vector code)."""
     if platform.machine() not in ("x86_64", "AMD64"):
         return platform.machine() or "unknown"
-    cap = ISA_CAPS[isa_cap()]
+    cap = ISA_CAPS[isa_cap(environ)]
     flags = cpu_flags()
     if cap >= 2 and "avx512f" in flags:
         return "avx512"

@@ -235,13 +235,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     for case in summary:
         for name in names:
             summary[case][name]["depth_within_0.5%"] = agreement(depths[names[0]][case], depths[name][case])
-    saved = os.environ.copy()
-    os.environ.update(parse_pairs(args.env, "--env"))
-    try:
-        isa = isa_record()
-    finally:
-        os.environ.clear()
-        os.environ.update(saved)
+    isa = isa_record(env)
+    isa["aten"] = str(next(iter(packages.values())).get("aten", ""))  # the workers', not this process's
     return {"cpu": cpu_model_name(), "isa": isa, "threads": args.threads, "rounds": args.rounds,
             "heap": not args.no_heap, "env": dict(parse_pairs(args.env, "--env")), "packages": packages,
             "trees": {name: {"path": str(tree), "eager": eager} for name, tree, eager in trees},

@@ -11,6 +11,7 @@ from __future__ import annotations
 import os
 import platform
 import subprocess
+from collections.abc import Mapping
 from pathlib import Path
 
 import torch
@@ -48,16 +49,18 @@ def cpu_isa_summary() -> str:
     return " ".join(present) if present else platform.machine()
 
 
-def isa_record() -> dict[str, str]:
-    """The ISA each part ran: CPU flags, ATen's dispatch level, oneDNN's cap and the kernels' clone."""
+def isa_record(environ: Mapping[str, str] | None = None) -> dict[str, str]:
+    """The ISA each part ran: CPU flags, ATen's dispatch level (this process's), the kernels'
+    version and the cap variables, under ``environ`` (default: this process's environment)."""
+    env = os.environ if environ is None else environ
     record = {
         "cpu_flags": cpu_isa_summary(),
         "aten": torch.backends.cpu.get_cpu_capability(),
-        "kernels": kernel_isa(),
+        "kernels": kernel_isa(env),
     }
     for name in ISA_VARIABLES:
-        if os.environ.get(name):
-            record[name] = os.environ[name]
+        if env.get(name):
+            record[name] = env[name]
     return record
 
 
