@@ -71,14 +71,14 @@ SOURCES = tuple(
 HEADERS = (CSRC / "target_clones.h", CSRC / "conv_rows.h", CSRC / "vec.h")
 LIBRARY_NAME = "zipmvs_cpu_kernels"
 # Portable flags: the build cache may be shared between machines (a container image), so no
-# -march=native (the GRU kernel carries its own AVX-512 / AVX2 clones, picked at load time).
+# -march=native (the kernels carry one version per x86 ISA, csrc/target_clones.h, picked at load time).
 # fp contraction off: the sweep does the same float operations as the eager path. -fopenmp: ATen's
 # parallel_for is an inline OpenMP loop, serial when the extension is compiled without it (its
 # GOMP symbols resolve to the OpenMP runtime torch has already loaded).
 CFLAGS = ("-O3", "-ffp-contract=off", "-fopenmp")
 
-#: Environment variable that caps the x86 clones the kernels are built with (``auto`` or unset:
-#: every clone, the CPU's best runs). Like oneDNN's ``ONEDNN_MAX_CPU_ISA`` and ATen's
+#: Environment variable that caps the x86 versions the kernels are built with (``auto`` or unset:
+#: every version, the CPU's best runs). Like oneDNN's ``ONEDNN_MAX_CPU_ISA`` and ATen's
 #: ``ATEN_CPU_CAPABILITY``, it lets an AVX-512 machine run, test and time the AVX2 code.
 ISA_ENV = "ZIPMVS_CPU_ISA"
 #: The values of ``ISA_ENV``, each with its ``ZIPMVS_ISA_CAP`` (csrc/target_clones.h).
@@ -211,7 +211,7 @@ def load_cpu_kernels() -> CpuKernels | None:
                 is_python_module=False,
                 verbose=False,
             )
-        LOGGER.info("fused CPU kernels ready in %.1f s (%s clones)", time.perf_counter() - t0, kernel_isa())
+        LOGGER.info("fused CPU kernels ready in %.1f s (%s code)", time.perf_counter() - t0, kernel_isa())
         ops = torch.ops.zipmvs
         return CpuKernels(
             ops.warp_group_correlation, ops.gds_gru, ops.gds_head, ops.one_channel_conv, ops.planar_conv, ops.view_weights
