@@ -1,4 +1,7 @@
-# zipmvs-train options of this run (last started 2026-12-22 04:27 UTC from docs/training/ab_control/config.yaml). Resume: zipmvs-train --config THIS_FILE
+# A/B control (session 11): ab_control's config cut to 800 steps (rate schedule over 800), seed 22, the slot loss off.
+# 2026-12-22 on the 2-core AMD EPYC VM, 1 thread, niced, beside other jobs. Results: docs/precision.md.
+# Run from the repository root as: OMP_WAIT_POLICY=PASSIVE nice -n 10 zipmvs-train --config docs/training/ab800_control_s22/config.yaml
+# (init: the shipped weights of commit d461594, fetched by init-weights). Finished record: no checkpoint kept.
 run-dir: runs/ab800_control_s22
 steps: 800
 batch-size: 2
