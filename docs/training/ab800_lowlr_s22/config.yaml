@@ -2,7 +2,7 @@
 # 2026-12-22 on the 2-core AMD EPYC VM, 1 thread, niced, beside other jobs. Results: docs/precision.md.
 # Run from the repository root as: OMP_WAIT_POLICY=PASSIVE nice -n 10 zipmvs-train --config docs/training/ab800_lowlr_s22/config.yaml
 # (init: the shipped weights of commit d461594, fetched by init-weights). Finished record: no checkpoint kept.
-run-dir: runs/lowlr_s22
+run-dir: runs/ab800_lowlr_s22
 steps: 800
 batch-size: 2
 lr: 3e-05

@@ -2,7 +2,7 @@
 # 2026-12-22 on the 2-core AMD EPYC VM, 1 thread, niced, beside other jobs. Results: docs/precision.md.
 # Run from the repository root as: OMP_WAIT_POLICY=PASSIVE nice -n 10 zipmvs-train --config docs/training/ab800_slot02_s21/config.yaml
 # (init: the shipped weights of commit d461594, fetched by init-weights). Finished record: no checkpoint kept.
-run-dir: runs/ab_slot02
+run-dir: runs/ab800_slot02_s21
 steps: 800
 batch-size: 2
 lr: 0.00015
