@@ -131,3 +131,26 @@ def test_a_training_set_smaller_than_a_batch_still_trains(tmp_path: Path) -> Non
     assert trainer.step == 2
     with pytest.raises(ConfigError, match="empty"):
         make_loader([], settings, 0)
+
+
+def test_weight_average_is_validated_beside_the_raw_weights_and_resumed(tmp_path: Path) -> None:
+    torch.set_num_threads(1)
+    train, val = _items([1, 2], 2), {"pairs": _items([5], 2)}
+    settings = TrainSettings(steps=2, batch_size=2, lr=1e-3, workers=0, checkpoint_every=1, validate_every=2,
+                             ema_decay=0.5)
+    trainer = Trainer(tmp_path / "run", train, val, settings)
+    start = {k: v.clone() for k, v in trainer.model.state_dict().items()}
+    trainer.run(progress=False)
+    record = json.loads((tmp_path / "run" / "val_log.jsonl").read_text().splitlines()[-1])
+    assert {"raw_score", "raw", "score", "pairs"} <= set(record) and "pairs" in record["raw"]
+    # After two steps at decay 0.5 the average sits between the start and the trained weights.
+    key = next(k for k, v in start.items() if v.is_floating_point() and not torch.equal(v, trainer.model.state_dict()[k]))
+    avg, cur = trainer.ema.state_dict()[key], trainer.model.state_dict()[key]
+    assert not torch.equal(avg, cur) and not torch.equal(avg, start[key])
+    saved = read_checkpoint(tmp_path / "run" / "checkpoint.pt")
+    assert torch.equal(saved["ema"][key], avg)
+    best = read_checkpoint(tmp_path / "run" / "best.pt")
+    assert torch.equal(best["state_dict"][key], avg)  # best.pt holds the average
+    again = Trainer(tmp_path / "run", train, val, TrainSettings(steps=3, batch_size=2, lr=1e-3, workers=0,
+                                                               checkpoint_every=1, validate_every=10, ema_decay=0.5))
+    assert torch.equal(again.ema.state_dict()[key], avg)

@@ -70,3 +70,29 @@ def test_soup_is_the_uniform_mean() -> None:
     assert torch.allclose(soup[other], (states[0][other] + states[1][other] + states[2][other]) / 3, atol=1e-6)
     with pytest.raises(CheckpointError):
         average_states([])
+
+
+def test_weight_ema_moves_by_one_minus_decay_and_copies_buffers() -> None:
+    from zipmvs_ros.errors import ConfigError
+    from zipmvs_ros.training.weight_average import WeightEma
+
+    torch.manual_seed(0)
+    model = torch.nn.Sequential(torch.nn.Linear(3, 2), torch.nn.BatchNorm1d(2))
+    ema = WeightEma(model, 0.75)
+    start = [p.detach().clone() for p in model.parameters()]
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(4.0)
+        model[1].running_mean.fill_(2.5)
+    ema.update(model)
+    for avg, s in zip(ema.model.parameters(), start):
+        assert torch.allclose(avg, s + 1.0)  # 0.75 * s + 0.25 * (s + 4)
+        assert not avg.requires_grad
+    assert torch.equal(ema.model[1].running_mean, model[1].running_mean)
+    assert next(model.parameters()).requires_grad  # the trained model is untouched
+    restored = WeightEma(model, 0.75)
+    restored.load_state_dict(ema.state_dict())
+    assert all(torch.equal(a, b) for a, b in zip(restored.model.parameters(), ema.model.parameters()))
+    for bad in (0.0, 1.0, -0.1):
+        with pytest.raises(ConfigError, match="decay"):
+            WeightEma(model, bad)

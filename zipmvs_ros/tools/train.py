@@ -149,6 +149,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--slot-loss", type=float, default=0.0, metavar="W",
                    help="levels 2 and 1: weight of the cross-entropy of the hypothesis probabilities against GT's "
                         "two bracketing hypotheses (training/loss.py: slot_cross_entropy; 0: off)")
+    p.add_argument("--ema-decay", type=float, default=0.0, metavar="D",
+                   help="keep an exponential moving average of the weights (decay D per step, e.g. 0.99); "
+                        "validation scores it beside the raw weights and best.pt is the average (0: off)")
     p.add_argument("--export-best", type=Path, default=None,
                    help="copy the best-validating weights here whenever they improve")
     p.add_argument("--cache-dir", type=Path, default=None, help="where rendered samples are kept (default RUN_DIR/cache)")
@@ -246,6 +249,7 @@ def _settings(args: argparse.Namespace, data: TrainingData) -> TrainSettings:
         checkpoint_every=args.checkpoint_every,
         validate_every=args.validate_every,
         bn_recalibration_batches=args.bn_recalibrate,
+        ema_decay=args.ema_decay,
         loss_weights=_loss_weights(args),
         part_weights=tuple(data.weights) if isinstance(data.train, ConcatDataset) else (),
     )

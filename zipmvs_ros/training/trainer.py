@@ -25,6 +25,7 @@ from zipmvs_ros.training import data_parallel
 from zipmvs_ros.training.loss import LossWeights, zipmvs_loss
 from zipmvs_ros.training.metrics import depth_metrics
 from zipmvs_ros.training.schedule import PAPER_EPOCHS, learning_rate
+from zipmvs_ros.training.weight_average import WeightEma
 
 LOG = logging.getLogger(__name__)
 
@@ -51,6 +52,10 @@ class TrainSettings:
     #: follow whichever source came last; a fresh pooled estimate serves every source.
     bn_recalibration_batches: int = 0
     loss_weights: LossWeights = field(default_factory=LossWeights)
+    #: > 0: keep an exponential moving average of the weights with this decay per step
+    #: (:class:`training.weight_average.WeightEma`); validation scores it beside the raw weights and
+    #: best.pt / best.json follow the average's score.
+    ema_decay: float = 0.0
 
     def validate(self) -> None:
         if self.steps < 1 or self.batch_size < 1:
@@ -59,6 +64,8 @@ class TrainSettings:
             raise ConfigError(f"batch size {self.batch_size} must split evenly over {self.processes} processes")
         if not self.lr > 0:
             raise ConfigError("lr must be positive")
+        if not 0.0 <= self.ema_decay < 1.0:
+            raise ConfigError(f"ema_decay must be in [0, 1) (0: off), got {self.ema_decay}")
 
 
 def seed_everything(seed: int) -> None:
@@ -183,7 +190,7 @@ class Trainer:
     """Runs and resumes a training job writing into ``run_dir``.
 
     Files (written by rank 0 alone in data-parallel runs): checkpoint.pt (resumable: weights,
-    optimizer, step), train_log.jsonl (one record per step with loss per level, averaged over
+    optimizer, step, the weight average when ``settings.ema_decay`` > 0), train_log.jsonl (one record per step with loss per level, averaged over
     the ranks), val_log.jsonl (validation metrics per validation set), best.pt
     and best.json (the weights with the best :func:`selection_score` so far, also copied to
     ``export_best`` when given), settings.json.
@@ -232,6 +239,7 @@ class Trainer:
         self.model = ZipMVS(model_config or ZipMVSConfig()).to(self.device)
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=settings.lr)
         self.step = 0
+        self._resumed_ema: dict[str, torch.Tensor] | None = None
         ckpt = self.run_dir / "checkpoint.pt"
         if ckpt.is_file():
             self._resume(ckpt)
@@ -242,6 +250,13 @@ class Trainer:
             self._initialise(init_weights)
         if self.world > 1:
             data_parallel.broadcast_parameters(self.model)
+        self.ema: WeightEma | None = None
+        if settings.ema_decay > 0:
+            self.ema = WeightEma(self.model, settings.ema_decay)
+            if self._resumed_ema is not None:
+                self.ema.load_state_dict(self._resumed_ema)
+            elif self.step > 0:
+                LOG.warning("%s has no weight average: it starts again from the step-%d weights", ckpt, self.step)
         if self.rank == 0:
             (self.run_dir / "settings.json").write_text(json.dumps(
                 {"settings": asdict(settings), "model": self.model.config.to_dict(), "metadata": self.metadata}, indent=2))
@@ -267,6 +282,7 @@ class Trainer:
         if "optimizer" in payload:
             self.optimizer.load_state_dict(payload["optimizer"])
         self.step = int(payload.get("step", 0))
+        self._resumed_ema = payload.get("ema")
         LOG.info("resumed %s at step %d", path, self.step)
 
     def save(self, path: Path | None = None) -> Path:
@@ -275,7 +291,8 @@ class Trainer:
             path or self.run_dir / "checkpoint.pt",
             self.model,
             metadata=meta,
-            extra={"optimizer": self.optimizer.state_dict(), "step": self.step},
+            extra={"optimizer": self.optimizer.state_dict(), "step": self.step,
+                   **({"ema": self.ema.state_dict()} if self.ema is not None else {})},
         )
 
     def _loader(self) -> DataLoader:
@@ -288,33 +305,47 @@ class Trainer:
         if self.world > 1 and not data_parallel.parameters_in_sync(self.model, tolerance=1e-6):
             raise data_parallel.DataParallelError(f"step {self.step}: the ranks' weights differ")
 
-    def recalibrate_batchnorm(self, batches: int) -> None:
-        """Re-estimate BatchNorm statistics over ``batches`` training batches drawn apart from the
-        training stream (see :func:`recalibrate_batchnorm`)."""
+    def recalibrate_batchnorm(self, batches: int, model: ZipMVS | None = None) -> None:
+        """Re-estimate BatchNorm statistics of ``model`` (default: the trained one) over ``batches``
+        training batches drawn apart from the training stream, the same ones for every model at one
+        step (see :func:`recalibrate_batchnorm`)."""
         loader = make_loader(self.train_set, self.settings, self.step, seed_offset=RECALIBRATION_SEED_OFFSET, workers=0)
-        recalibrate_batchnorm(self.model, loader, batches, self.device)
+        recalibrate_batchnorm(self.model if model is None else model, loader, batches, self.device)
+
+    def _score(self, model: ZipMVS, label: str) -> dict[str, dict[str, float]]:
+        """Every validation set's metrics of ``model`` (BatchNorm re-estimated first when asked)."""
+        if self.settings.bn_recalibration_batches > 0:
+            self.recalibrate_batchnorm(self.settings.bn_recalibration_batches, model)
+        metrics = {name: evaluate_dataset(model, ds, self.device) for name, ds in self.val_sets.items()}
+        for name, m in metrics.items():
+            LOG.info("step %d %s%s: abs_rel %.4f within_2pct %.3f", self.step, name, label, m["abs_rel"], m["within_2pct"])
+        return metrics
 
     def validate(self) -> dict[str, float]:
-        """Score every validation set; keep the weights when the selection score improves.
+        """Score every validation set; keep the weights when the selection score improves. With a
+        weight average the average is scored too and is what the record's metrics, the score and
+        best.pt are of; the raw weights' metrics go under "raw" and "raw_score".
 
         Returns:
             the flat metrics of the first set plus "score" and "step".
         """
-        if self.settings.bn_recalibration_batches > 0:
-            self.recalibrate_batchnorm(self.settings.bn_recalibration_batches)
-        metrics = {name: evaluate_dataset(self.model, ds, self.device) for name, ds in self.val_sets.items()}
+        metrics = self._score(self.model, "")
+        record: dict[str, Any] = {"step": self.step}
+        kept = self.model
+        if self.ema is not None:
+            record.update(raw_score=selection_score(metrics), raw=metrics)
+            metrics = self._score(self.ema.model, " (weight average)")
+            kept = self.ema.model
         score = selection_score(metrics)
-        record = {"step": self.step, "score": score, **{name: m for name, m in metrics.items()}}
+        record.update(score=score, **{name: m for name, m in metrics.items()})
         with open(self.run_dir / "val_log.jsonl", "a", encoding="utf-8") as vlog:
             vlog.write(json.dumps(record) + "\n")
-        for name, m in metrics.items():
-            LOG.info("step %d %s: abs_rel %.4f within_2pct %.3f", self.step, name, m["abs_rel"], m["within_2pct"])
         if math.isfinite(score) and score > self.best_score:
             self.best_score = score
             meta = {**self.metadata, "step": self.step, "validation": metrics, "selection_score": score}
-            save_checkpoint(self.run_dir / "best.pt", self.model, metadata=meta)
+            save_checkpoint(self.run_dir / "best.pt", kept, metadata=meta)
             if self.export_best is not None:
-                save_checkpoint(self.export_best, self.model, metadata=meta)
+                save_checkpoint(self.export_best, kept, metadata=meta)
             (self.run_dir / "best.json").write_text(json.dumps(record, indent=2) + "\n")
             LOG.info("step %d: new best selection score %.4f", self.step, score)
         first = next(iter(metrics.values()))
@@ -355,6 +386,8 @@ class Trainer:
                 if s.grad_clip > 0:
                     torch.nn.utils.clip_grad_norm_(self.model.parameters(), s.grad_clip)
                 self.optimizer.step()
+                if self.ema is not None:
+                    self.ema.update(self.model)
                 self.step += 1
                 record = {"step": self.step, "lr": lr, "loss": loss_value, "time_s": time.perf_counter() - t0, **terms}
                 log.write(json.dumps(record) + "\n")
