@@ -154,3 +154,33 @@ def test_weight_average_is_validated_beside_the_raw_weights_and_resumed(tmp_path
     again = Trainer(tmp_path / "run", train, val, TrainSettings(steps=3, batch_size=2, lr=1e-3, workers=0,
                                                                checkpoint_every=1, validate_every=10, ema_decay=0.5))
     assert torch.equal(again.ema.state_dict()[key], avg)
+
+
+def test_validation_does_not_shift_the_training_stream(tmp_path: Path) -> None:
+    torch.set_num_threads(1)
+    class Augmented(torch.utils.data.Dataset):
+        """Each draw brightened at random from the global RNG, as the real sets' augmentation."""
+
+        def __init__(self, items: list[dict[str, torch.Tensor]]) -> None:
+            self.items = items
+
+        def __len__(self) -> int:
+            return len(self.items)
+
+        def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+            item = dict(self.items[i])
+            item["images"] = item["images"] * (0.9 + 0.2 * torch.rand(()))
+            return item
+
+    train = ConcatDataset([Augmented(_items([1, 2], 2)), Augmented(_items([3, 4], 2))])
+    val = {"pairs": _items([5], 2)}
+    states = []
+    for name, every, ema in (("often", 1, 0.9), ("once", 3, 0.0)):
+        settings = TrainSettings(steps=3, batch_size=2, lr=1e-3, workers=0, checkpoint_every=10, validate_every=every,
+                                 bn_recalibration_batches=1, ema_decay=ema, seed=4, part_weights=(1.0, 1.0))
+        trainer = Trainer(tmp_path / name, train, val, settings)
+        trainer.run(progress=False)
+        states.append(trainer.model.state_dict())
+    # Validating (BatchNorm batches drawn, augmented and run) after every step, with a weight
+    # average scored too, leaves the trained weights exactly as validating only at the end.
+    assert all(torch.equal(states[0][k], states[1][k]) for k in states[0])

@@ -2,6 +2,7 @@
 single-process or data-parallel over local processes (:mod:`training.data_parallel`)."""
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import math
@@ -66,6 +67,23 @@ class TrainSettings:
             raise ConfigError("lr must be positive")
         if not 0.0 <= self.ema_decay < 1.0:
             raise ConfigError(f"ema_decay must be in [0, 1) (0: off), got {self.ema_decay}")
+
+
+@contextlib.contextmanager
+def rng_preserved() -> Iterator[None]:
+    """Leave the global random generators (Python's, numpy's, torch's CPU and initialised CUDA
+    ones) as they were: what runs inside (a validation's BatchNorm batches, their augmentation)
+    does not shift the training stream that follows."""
+    py_state, np_state, torch_state = random.getstate(), np.random.get_state(), torch.random.get_rng_state()
+    cuda_states = torch.cuda.get_rng_state_all() if torch.cuda.is_available() and torch.cuda.is_initialized() else None
+    try:
+        yield
+    finally:
+        random.setstate(py_state)
+        np.random.set_state(np_state)
+        torch.random.set_rng_state(torch_state)
+        if cuda_states is not None:
+            torch.cuda.set_rng_state_all(cuda_states)
 
 
 def seed_everything(seed: int) -> None:
@@ -400,7 +418,8 @@ class Trainer:
                     if lead:
                         self.save()
                 if lead and self.val_sets and (self.step % val_every == 0 or self.step == s.steps):
-                    last_val = self.validate()
+                    with rng_preserved():  # training continues as if no validation had run
+                        last_val = self.validate()
         if bar is not None:
             bar.close()
         return last_val
