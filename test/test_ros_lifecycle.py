@@ -54,6 +54,9 @@ def test_lifecycle_transitions_through_the_services(cov_bag: Path, ctx: rclpy.Co
                        "-r", "image:=/camera/image_raw", "-r", "camera_info:=/camera/camera_info",
                        "-r", "pose:=/camera/pose", "-p", "pose_type:=PoseWithCovarianceStamped",
                        "-p", "model.inference_hw:=[64,80]", "-p", "diagnostics.period_s:=0.2",
+                       # reliable inputs: a best-effort reader drops what comes before it has matched the
+                       # replay's writers (1 of 10 frames now and then), and the counts below are exact
+                       "-p", "input_qos.reliability:=reliable",
                        "-p", "use_sim_time:=true"], log_path, module="zipmvs_ros.ros.node_lifecycle")
     probe = OutputProbe(ctx, "/managed", name="lifecycle_probe")
     node = probe.node
@@ -88,7 +91,9 @@ def test_lifecycle_transitions_through_the_services(cov_bag: Path, ctx: rclpy.Co
         assert probe.spin_until(lambda: len(probe.depth) >= 1 and probe.values().get("worker_busy") == "False", 60.0), \
             log_path.read_text()[-3000:]
         got = len(probe.depth)
-        assert probe.counter("rejected_pose") == 0 and probe.counter("poses") == 10
+        # The diagnostics that said the worker is idle may predate the last pose's callback.
+        assert probe.spin_until(lambda: probe.counter("poses") == 10, 10.0), probe.values()
+        assert probe.counter("rejected_pose") == 0
 
         assert transition(Transition.TRANSITION_DEACTIVATE)
         assert state() == State.PRIMARY_STATE_INACTIVE
