@@ -40,6 +40,7 @@ from zipmvs_ros.data.middlebury_stereo import load_scene
 from zipmvs_ros.data.sevenscenes import load_view_set, open_sequence
 from zipmvs_ros.data.view_set import ViewSet
 from zipmvs_ros.errors import InputError, ZipMVSError
+from zipmvs_ros.model.checkpoint import default_weights_path
 from zipmvs_ros.tools.cli_common import fail, setup_logging
 from zipmvs_ros.tools.machine import cpu_model_name, isa_record
 
@@ -204,9 +205,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             raise InputError(f"--tree {name}={tree}: no zipmvs_ros/core/pipeline.py there")
     if args.rounds < 1 or args.warmup < 0 or args.threads < 1:
         raise InputError("need --rounds >= 1, --warmup >= 0 and --threads >= 1")
-    weights = args.weights or Path(__file__).resolve().parents[1] / "weights" / "zipmvs.pt"
-    env = dict(os.environ)
-    env.update(parse_pairs(args.env, "--env"))
+    weights = args.weights or default_weights_path()
+    overrides = dict(parse_pairs(args.env, "--env"))
+    env = {**os.environ, **overrides}
     cases = load_cases(args.sevenscenes, args.middlebury)
     times: dict[str, dict[str, list[float]]] = {c.name: {n: [] for n in names} for c in cases}
     with tempfile.TemporaryDirectory() as folder:
@@ -238,7 +239,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     isa = isa_record(env)
     isa["aten"] = str(next(iter(packages.values())).get("aten", ""))  # the workers', not this process's
     return {"cpu": cpu_model_name(), "isa": isa, "threads": args.threads, "rounds": args.rounds,
-            "heap": not args.no_heap, "env": dict(parse_pairs(args.env, "--env")), "packages": packages,
+            "heap": not args.no_heap, "env": overrides, "packages": packages,
             "trees": {name: {"path": str(tree), "eager": eager} for name, tree, eager in trees},
             "cases": summary}
 
@@ -255,8 +256,7 @@ def main(argv: list[str] | None = None) -> int:
             LOG.info("%s %s: median %.3f s, ratio %.3f (%.3f-%.3f), depth within 0.5 %% of %s: %.4f", case, name,
                      row["seconds_median"], row["ratio_median"], row["ratio_min"], row["ratio_max"],
                      next(iter(rows)), row["depth_within_0.5%"])
-    print(json.dumps(result["cases"] and {c: {n: round(r["ratio_median"], 3) for n, r in rows.items()}
-                                          for c, rows in result["cases"].items()}))
+    print(json.dumps({c: {n: round(r["ratio_median"], 3) for n, r in rows.items()} for c, rows in result["cases"].items()}))
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(result, indent=2) + "\n")
