@@ -208,8 +208,8 @@ class Trainer:
     """Runs and resumes a training job writing into ``run_dir``.
 
     Files (written by rank 0 alone in data-parallel runs): checkpoint.pt (resumable: weights,
-    optimizer, step, the weight average when ``settings.ema_decay`` > 0), train_log.jsonl (one record per step with loss per level, averaged over
-    the ranks), val_log.jsonl (validation metrics per validation set), best.pt
+    optimizer, step, the weight average when ``settings.ema_decay`` > 0), train_log.jsonl (one
+    record per step with loss per level, averaged over the ranks), val_log.jsonl (validation metrics per validation set), best.pt
     and best.json (the weights with the best :func:`selection_score` so far, also copied to
     ``export_best`` when given), settings.json.
 
@@ -257,10 +257,10 @@ class Trainer:
         self.model = ZipMVS(model_config or ZipMVSConfig()).to(self.device)
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=settings.lr)
         self.step = 0
-        self._resumed_ema: dict[str, torch.Tensor] | None = None
+        resumed_ema: dict[str, torch.Tensor] | None = None
         ckpt = self.run_dir / "checkpoint.pt"
         if ckpt.is_file():
-            self._resume(ckpt)
+            resumed_ema = self._resume(ckpt)
             if self.rank == 0:
                 for name in ("train_log.jsonl", "val_log.jsonl"):
                     _drop_records_after(self.run_dir / name, self.step)
@@ -271,8 +271,8 @@ class Trainer:
         self.ema: WeightEma | None = None
         if settings.ema_decay > 0:
             self.ema = WeightEma(self.model, settings.ema_decay)
-            if self._resumed_ema is not None:
-                self.ema.load_state_dict(self._resumed_ema)
+            if resumed_ema is not None:
+                self.ema.load_state_dict(resumed_ema)
             elif self.step > 0:
                 LOG.warning("%s has no weight average: it starts again from the step-%d weights", ckpt, self.step)
         if self.rank == 0:
@@ -292,7 +292,8 @@ class Trainer:
             LOG.info("initialising from %s without %d parameters of dropped blocks", path, len(result.unexpected_keys))
         LOG.info("initialised from %s", path)
 
-    def _resume(self, path: Path) -> None:
+    def _resume(self, path: Path) -> dict[str, torch.Tensor] | None:
+        """Load weights, optimizer and step from ``path``; returns its weight average (None if it has none)."""
         payload = read_checkpoint(path)
         if ZipMVSConfig.from_dict(payload["config"]) != self.model.config:
             raise CheckpointError(f"{path} was trained with another model config; use a new run directory")
@@ -300,8 +301,8 @@ class Trainer:
         if "optimizer" in payload:
             self.optimizer.load_state_dict(payload["optimizer"])
         self.step = int(payload.get("step", 0))
-        self._resumed_ema = payload.get("ema")
         LOG.info("resumed %s at step %d", path, self.step)
+        return payload.get("ema")
 
     def save(self, path: Path | None = None) -> Path:
         meta = {**self.metadata, "step": self.step, "settings": json.loads(json.dumps(asdict(self.settings)))}
@@ -325,8 +326,9 @@ class Trainer:
 
     def recalibrate_batchnorm(self, batches: int, model: ZipMVS | None = None) -> None:
         """Re-estimate BatchNorm statistics of ``model`` (default: the trained one) over ``batches``
-        training batches drawn apart from the training stream, the same ones for every model at one
-        step (see :func:`recalibrate_batchnorm`)."""
+        training batches drawn apart from the training stream: the same samples for every model at
+        one step, their crops and augmentation drawn from the global RNG (see
+        :func:`recalibrate_batchnorm`)."""
         loader = make_loader(self.train_set, self.settings, self.step, seed_offset=RECALIBRATION_SEED_OFFSET, workers=0)
         recalibrate_batchnorm(self.model if model is None else model, loader, batches, self.device)
 
