@@ -8,9 +8,18 @@ from torch.nn import functional as F
 from zipmvs_ros.data.synthetic import make_sample
 from zipmvs_ros.data.training_set import frames_to_item
 from zipmvs_ros.errors import ConfigError
+from zipmvs_ros.model.config import ZipMVSConfig
 from zipmvs_ros.model.zipmvs import ZipMVS
 from zipmvs_ros.tools.precision_report import format_report
-from zipmvs_ros.training.precision_budget import COUNTERFACTUALS, STAGES, centre_replaced_by_gt, precision_budget
+from zipmvs_ros.training.precision_budget import (
+    COUNTERFACTUALS,
+    SENSITIVITIES,
+    STAGES,
+    batchnorm_per_image,
+    centre_replaced_by_gt,
+    interval_scaled,
+    precision_budget,
+)
 from zipmvs_ros.training.speculator_report import speculation_replaced_by_input
 
 
@@ -48,6 +57,53 @@ def test_gt_centre_puts_level1_hypotheses_around_gt_and_is_removed() -> None:
             pass
 
 
+def test_interval_scaled_moves_hypotheses_towards_the_centre_and_is_removed() -> None:
+    torch.manual_seed(0)
+    model = ZipMVS(ZipMVSConfig(use_gds=False)).eval()
+    b = _batch(3)
+    with torch.no_grad():
+        before = _forward(model, b)
+        with interval_scaled(model, 1, 0.5):
+            narrow = _forward(model, b)
+        after = _forward(model, b)
+    assert torch.equal(before.depth, after.depth)  # hook gone
+    # Same centre (levels 3 and 2 untouched); level 1's inverse offsets halve where no clamp acted.
+    assert torch.equal(before.levels[2].depth, narrow.levels[2].depth)
+    size = tuple(before.levels[1].hypotheses.shape[2:])
+    inv_c = 1.0 / F.interpolate(before.levels[2].depth, size=size, mode="bilinear", align_corners=False)
+    off_before = 1.0 / before.levels[1].hypotheses - inv_c
+    off_narrow = 1.0 / narrow.levels[1].hypotheses - inv_c
+    d_min, d_max = float(b["depth_min"]), float(b["depth_max"])
+    unclamped = ((before.levels[1].hypotheses > d_min * (1 + 1e-4)) & (before.levels[1].hypotheses < d_max * (1 - 1e-4))).all(1, keepdim=True)
+    assert float(unclamped.float().mean()) > 0.5
+    mask = unclamped.expand_as(off_before)
+    assert torch.allclose(off_narrow[mask], 0.5 * off_before[mask], rtol=1e-3, atol=1e-7)
+    with pytest.raises(ConfigError, match="levels 2 and 1"):
+        with interval_scaled(model, 3, 0.5):
+            pass
+    with pytest.raises(ConfigError, match="positive"):
+        with interval_scaled(model, 1, 0.0):
+            pass
+
+
+def test_batchnorm_per_image_uses_the_images_statistics_and_restores_the_model() -> None:
+    torch.manual_seed(0)
+    model = ZipMVS().eval()
+    norms = [m for m in model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
+    running = [m.running_mean.clone() for m in norms]
+    b = _batch(3)
+    with torch.no_grad():
+        before = _forward(model, b).depth
+        with batchnorm_per_image(model):
+            per_image = _forward(model, b).depth
+            assert all(m.training and not m.track_running_stats for m in norms)
+        after = _forward(model, b).depth
+    assert torch.equal(before, after)
+    assert not torch.allclose(before, per_image)  # default running stats are not the image's
+    assert all(not m.training and m.track_running_stats for m in norms)
+    assert all(torch.equal(r, m.running_mean) for r, m in zip(running, norms))
+
+
 def test_budget_report_is_consistent() -> None:
     torch.manual_seed(0)
     model = ZipMVS()
@@ -57,7 +113,10 @@ def test_budget_report_is_consistent() -> None:
     n_valid = int(sum(int(item["mask"].sum()) for _, item in samples))
     assert entry["pixels"] == n_valid
     assert set(entry["stages"]) == set(STAGES) and set(entry["counterfactual"]) == set(COUNTERFACTUALS)
-    for shares in list(entry["stages"].values()) + [s for cf in entry["counterfactual"].values() for s in cf.values()]:
+    assert set(entry["sensitivity"]) == set(SENSITIVITIES)
+    assert all(set(stages) == {"level1", "refined"} for stages in entry["sensitivity"].values())
+    perturbed = [s for group in ("counterfactual", "sensitivity") for cf in entry[group].values() for s in cf.values()]
+    for shares in list(entry["stages"].values()) + perturbed:
         values = [shares[k] for k in ("within_1pct", "within_2pct", "within_5pct", "within_10pct")]
         assert all(0.0 <= v <= 1.0 for v in values) and values == sorted(values)
     # Level 2 is not touched by a level-1 counterfactual; level-2 counterfactual has both levels.
@@ -77,6 +136,7 @@ def test_budget_report_is_consistent() -> None:
     assert sum(slots["mean_probability"]) == pytest.approx(1.0, abs=1e-5)
     table = format_report(report)
     assert "### synthetic" in table and "gt_centre_level1: level1" in table
+    assert "sensitivity batchnorm_per_image: refined" in table
 
 
 def test_budget_refuses_samples_without_gt() -> None:

@@ -3,8 +3,8 @@
 Runs :func:`training.precision_budget.precision_budget` on Middlebury stereo scenes (default:
 the three held back from training), 7-Scenes references from the held-back block and/or
 synthetic validation scenes, prints one table per data group (each stage's share within
-1 / 2 / 5 / 10 %, the counterfactuals with a GT centre, the oracle hypothesis, the level-1
-interval and the slot probabilities with symmetric hypotheses) and writes the whole report as
+1 / 2 / 5 / 10 %, the counterfactuals with a GT centre, the sensitivities to the DDR interval
+width and to BatchNorm statistics, the oracle hypothesis, the level-1 interval and the slot probabilities with symmetric hypotheses) and writes the whole report as
 JSON with ``--json``. What each entry means is in the module docstring of
 ``zipmvs_ros/training/precision_budget.py`` and in docs/precision.md.
 
@@ -56,6 +56,9 @@ def format_report(report: dict[str, dict[str, object]]) -> str:
         for cf, stages in entry["counterfactual"].items():  # type: ignore[attr-defined]
             for stage, shares in stages.items():
                 lines.append(_row(f"{cf}: {stage}", shares))
+        for name, stages in entry.get("sensitivity", {}).items():  # type: ignore[attr-defined]
+            for stage, shares in stages.items():
+                lines.append(_row(f"sensitivity {name}: {stage}", shares))
         for name, shares in entry["ceiling"].items():  # type: ignore[attr-defined]
             lines.append(_row(f"ceiling (GT only): {name}", shares))
         lines.append("")

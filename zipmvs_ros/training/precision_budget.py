@@ -19,6 +19,12 @@ depth nearest-upsampled, as ``zipmvs-eval`` scores the refined output):
   (nearest) to the input size ("level1_resolution"), and GT at level 2's size upsampled to level
   1's as the centre is (``bilinear``, the paper's U) or with ``nearest``, scored against GT at
   level 1's size on pixels whose upsampling support has GT ("centre_bilinear", "centre_nearest");
+* ``sensitivity``: level 1 and the refined output when one part of the network is perturbed
+  without GT: a level's DDR offsets from the centre scaled by 0.7 or 1.4 (a narrower or wider
+  interval, ``interval_level<l>_x<f>``), and BatchNorm normalising with each image's own
+  statistics instead of the running ones (``batchnorm_per_image``). A large change on held-back
+  scenes that the training scenes do not share says the scenes' score is fragile there, not
+  that the perturbation is better;
 * ``slots``: with every level-1 hypothesis symmetric about GT, the share of pixels whose most
   probable hypothesis is each sorted slot and the mean probability per slot (slot 2 is GT: a
   regulariser that reads the cost puts most mass there).
@@ -42,6 +48,9 @@ THRESHOLDS = (0.01, 0.02, 0.05, 0.10)
 QUANTILES = (0.1, 0.25, 0.5, 0.75, 0.9)
 STAGES = ("level3", "level2", "level1", "level1_bilinear", "refined")
 COUNTERFACTUALS = ("gt_centre_level2", "gt_centre_level1", "gt_centre_and_speculation_level1")
+#: Factors on the DDR offsets of the interval sensitivities (both fine levels, one at a time).
+INTERVAL_FACTORS = (0.7, 1.4)
+SENSITIVITIES = tuple(f"interval_level{lvl}_x{f}" for lvl in (1, 2) for f in INTERVAL_FACTORS) + ("batchnorm_per_image",)
 
 
 def _at(x: torch.Tensor, size: tuple[int, int], mode: str = "nearest") -> torch.Tensor:
@@ -78,6 +87,57 @@ def centre_replaced_by_gt(model: ZipMVS, level: int, depth_gt: torch.Tensor) -> 
     finally:
         for handle in handles:
             handle.remove()
+
+
+@contextmanager
+def interval_scaled(model: ZipMVS, level: int, factor: float) -> Iterator[None]:
+    """Within the block, level ``level``'s DDR hypotheses sit ``factor`` times as far from the
+    centre in inverse depth (a narrower interval for factor < 1), clamped to the depth range
+    again. Equal to scaling theta_l except where the range clamp had already acted.
+
+    Args:
+        level: 2 or 1.
+        factor: > 0.
+    """
+    if level not in (1, 2):
+        raise ConfigError(f"DDR intervals exist at levels 2 and 1, not {level}")
+    if not factor > 0:
+        raise ConfigError(f"the interval factor must be positive, got {factor}")
+
+    def scaled(_module: torch.nn.Module, args: tuple, output: tuple[torch.Tensor, torch.Tensor]) -> tuple:
+        hypotheses, coeff = output  # (B, n, H, W), (B, 1, H, W)
+        depth_up, d_min, d_max = args[0], args[2], args[3]
+        inv_c = 1.0 / depth_up.clamp_min(1e-6)
+        inv = inv_c + factor * (1.0 / hypotheses - inv_c)
+        inv_near = (1.0 / d_min).to(inv.dtype).view(-1, 1, 1, 1)
+        inv_far = (1.0 / d_max).to(inv.dtype).view(-1, 1, 1, 1)
+        return 1.0 / torch.maximum(torch.minimum(inv, inv_near), inv_far), coeff
+
+    handle = model.ddr[str(level)].register_forward_hook(scaled)
+    try:
+        yield
+    finally:
+        handle.remove()
+
+
+@contextmanager
+def batchnorm_per_image(model: ZipMVS) -> Iterator[None]:
+    """Within the block every BatchNorm normalises with the statistics of the tensor it sees
+    (the running statistics untouched) and the fused CPU kernels (which fold BatchNorm) are off."""
+    norms = [m for m in model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
+    saved = [(m.training, m.track_running_stats) for m in norms]
+    kernels = model.use_cpu_kernels
+    model.use_cpu_kernels = False
+    for m in norms:
+        m.track_running_stats = False
+        m.train()
+    try:
+        yield
+    finally:
+        model.use_cpu_kernels = kernels
+        for m, (training, track) in zip(norms, saved):
+            m.track_running_stats = track
+            m.train(training)
 
 
 def _np(x: torch.Tensor) -> np.ndarray:
@@ -184,6 +244,17 @@ def _sample_stats(model: ZipMVS, batch: dict[str, torch.Tensor], pool: _Pool) ->
             for j in range(prob.shape[1]):
                 pool.add(f"slots/probability/{j}", _np(prob[:, j][v]))
 
+    for name in SENSITIVITIES:
+        if name == "batchnorm_per_image":
+            manager = batchnorm_per_image(model)
+        else:
+            level, factor = name.removeprefix("interval_level").split("_x")
+            manager = interval_scaled(model, int(level), float(factor))
+        with manager:
+            sv = _forward(model, batch)
+        pool.add(f"sens/{name}/level1", _rel(_at(sv.levels[1].depth, size), gt, valid))
+        pool.add(f"sens/{name}/refined", _rel(sv.depth, gt, valid))
+
 
 def _group_report(pool: _Pool, hypotheses: int) -> dict[str, object]:
     report: dict[str, object] = {"pixels": int(pool.get("stage/refined").size)}
@@ -196,6 +267,10 @@ def _group_report(pool: _Pool, hypotheses: int) -> dict[str, object]:
     report["counterfactual"] = {
         name: {key.split("/")[-1]: _shares(pool.get(key)) for key in sorted(pool.parts) if key.startswith(f"cf/{name}/")}
         for name in COUNTERFACTUALS
+    }
+    report["sensitivity"] = {
+        name: {stage: _shares(pool.get(f"sens/{name}/{stage}")) for stage in ("level1", "refined")}
+        for name in SENSITIVITIES
     }
     report["ceiling"] = {k: _shares(pool.get(f"ceiling/{k}"))
                          for k in ("level1_resolution", "centre_bilinear", "centre_nearest")}
@@ -231,7 +306,8 @@ def precision_budget(
         device: where to run.
 
     Returns:
-        {group: {"pixels", "stages", "oracle", "counterfactual", "ceiling", "interval", "bracketed", "slots"}}.
+        {group: {"pixels", "stages", "oracle", "counterfactual", "sensitivity", "ceiling", "interval",
+        "bracketed", "slots"}}.
     """
     model.eval()
     pools: dict[str, _Pool] = {}
@@ -246,4 +322,5 @@ def precision_budget(
     return {group: _group_report(pool, model.config.hypotheses_at(1)) for group, pool in pools.items()}
 
 
-__all__ = ["precision_budget", "centre_replaced_by_gt", "THRESHOLDS", "STAGES", "COUNTERFACTUALS"]
+__all__ = ["precision_budget", "centre_replaced_by_gt", "interval_scaled", "batchnorm_per_image", "THRESHOLDS",
+           "STAGES", "COUNTERFACTUALS", "SENSITIVITIES"]
