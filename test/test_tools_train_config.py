@@ -29,7 +29,8 @@ CROP192 = [
 ]
 #: Options the run above leaves at their defaults, set to something else.
 OTHERS = ["--no-gds", "--no-synthetic", "--no-augment", "--ddr-spacing", "fixed", "--mvsnet", "a/b", "--mvsnet", "c",
-          "--export", "out/w.pt", "--export-best", "out/best.pt", "--family", "space", "-v"]
+          "--export", "out/w.pt", "--export-best", "out/best.pt", "--family", "space", "-v",
+          "--loss-weights", "refined=4,level3=0.25"]
 
 
 def _options(ns: argparse.Namespace) -> dict:
@@ -234,3 +235,13 @@ def test_main_stops_when_the_initial_weights_cannot_be_had(tmp_path: Path, caplo
         assert train.main(["--config", str(path)]) == 1
     assert "git show " + "0" * 40 in caplog.text
     assert not (tmp_path / "run").exists() and not (tmp_path / "init.pt").exists()
+
+
+def test_loss_weights_reweight_the_named_depth_terms_only() -> None:
+    args = train.parse_run(["--run-dir", "r", "--loss-weights", "refined=4,level1=1.5", "--slot-loss", "0.1"]).options
+    weights = train._loss_weights(args)
+    assert (weights.refined, weights.level1, weights.slot1) == (4.0, 1.5, 0.1)
+    assert (weights.level3, weights.level2) == (0.5, 1.0)  # unnamed terms keep their defaults
+    for bad in ("slot1=1", "refined=-1", "refined=x", "refined=nan"):
+        with pytest.raises(SystemExit):
+            train.parse_run(["--run-dir", "r", "--loss-weights", bad])

@@ -99,8 +99,28 @@ def format_mix(mix: dict[str, float]) -> str:
     return ",".join(f"{name}={weight!r}" for name, weight in mix.items())
 
 
+#: The depth terms --loss-weights may reweight (the others have their own flags).
+DEPTH_TERMS = ("level3", "level2", "level1", "speculative2", "speculative1", "refined")
+
+
+def parse_loss_weights(text: str) -> dict[str, float]:
+    """"refined=4,level3=0.25" -> {"refined": 4.0, "level3": 0.25} (terms of :data:`DEPTH_TERMS`)."""
+    out: dict[str, float] = {}
+    for part in filter(None, (p.strip() for p in text.split(","))):
+        name, _, value = part.partition("=")
+        if name not in DEPTH_TERMS:
+            raise argparse.ArgumentTypeError(f"unknown loss term {name!r} in --loss-weights (use {', '.join(DEPTH_TERMS)})")
+        try:
+            out[name] = float(value)
+        except ValueError as exc:
+            raise argparse.ArgumentTypeError(f"--loss-weights {part!r}: expected TERM=WEIGHT") from exc
+        if not (out[name] >= 0 and math.isfinite(out[name])):
+            raise argparse.ArgumentTypeError(f"--loss-weights {part!r}: weights must be finite and >= 0")
+    return out
+
+
 #: How parsed values of this parser's own types are written into a config file.
-FORMATTERS = {parse_size: format_size, parse_mix: format_mix}
+FORMATTERS = {parse_size: format_size, parse_mix: format_mix, parse_loss_weights: format_mix}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -149,6 +169,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--slot-loss", type=float, default=0.0, metavar="W",
                    help="levels 2 and 1: weight of the cross-entropy of the hypothesis probabilities against GT's "
                         "two bracketing hypotheses (training/loss.py: slot_cross_entropy; 0: off)")
+    p.add_argument("--loss-weights", type=parse_loss_weights, default={}, metavar="TERM=W,...",
+                   help=f"weights of the depth terms ({', '.join(DEPTH_TERMS)}; unnamed ones keep "
+                        "training/loss.py's defaults: level3 0.5, refined 2, speculative 0.5, the others 1)")
     p.add_argument("--ema-decay", type=float, default=0.0, metavar="D",
                    help="keep an exponential moving average of the weights (decay D per step, e.g. 0.99); "
                         "validation scores it beside the raw weights and best.pt is the average (0: off)")
@@ -256,11 +279,11 @@ def _settings(args: argparse.Namespace, data: TrainingData) -> TrainSettings:
 
 
 def _loss_weights(args: argparse.Namespace) -> LossWeights:
-    """The loss weights the flags ask for (--gds-choice-loss, --slot-loss)."""
+    """The loss weights the flags ask for (--gds-choice-loss, --slot-loss, --loss-weights)."""
     if args.slot_loss < 0 or not math.isfinite(args.slot_loss):
         raise ConfigError(f"--slot-loss must be a finite weight >= 0, got {args.slot_loss}")
     gds = {"speculative_best": 0.5, "speculative_choice": 0.1} if args.gds_choice_loss else {}
-    return LossWeights(**gds, slot2=args.slot_loss, slot1=args.slot_loss)
+    return LossWeights(**gds, slot2=args.slot_loss, slot1=args.slot_loss, **args.loss_weights)
 
 
 def _metadata(args: argparse.Namespace, data: TrainingData) -> dict:
