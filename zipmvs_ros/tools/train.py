@@ -78,20 +78,26 @@ INIT_WEIGHTS = "init-weights"
 RUN_STATE_FILES = ("checkpoint.pt", "best.pt", "best.json", "train_log.jsonl", "val_log.jsonl")
 
 
-def parse_mix(text: str) -> dict[str, float]:
-    """"synthetic=0.3,middlebury=0.35" -> {"synthetic": 0.3, "middlebury": 0.35}."""
+def _parse_named_weights(text: str, names: tuple[str, ...], flag: str, what: str) -> dict[str, float]:
+    """"a=0.3,b=2" -> {"a": 0.3, "b": 2.0}; names outside ``names`` and weights that are negative
+    or not finite are refused with an argparse error naming ``flag``."""
     out: dict[str, float] = {}
     for part in filter(None, (p.strip() for p in text.split(","))):
         name, _, value = part.partition("=")
-        if name not in SOURCES:
-            raise argparse.ArgumentTypeError(f"unknown source {name!r} in --mix (use {', '.join(SOURCES)})")
+        if name not in names:
+            raise argparse.ArgumentTypeError(f"unknown {what} {name!r} in {flag} (use {', '.join(names)})")
         try:
             out[name] = float(value)
         except ValueError as exc:
-            raise argparse.ArgumentTypeError(f"--mix {part!r}: expected NAME=WEIGHT") from exc
-        if out[name] < 0:
-            raise argparse.ArgumentTypeError(f"--mix {part!r}: weights must be >= 0")
+            raise argparse.ArgumentTypeError(f"{flag} {part!r}: expected NAME=WEIGHT") from exc
+        if not (out[name] >= 0 and math.isfinite(out[name])):
+            raise argparse.ArgumentTypeError(f"{flag} {part!r}: weights must be finite and >= 0")
     return out
+
+
+def parse_mix(text: str) -> dict[str, float]:
+    """"synthetic=0.3,middlebury=0.35" -> {"synthetic": 0.3, "middlebury": 0.35}."""
+    return _parse_named_weights(text, SOURCES, "--mix", "source")
 
 
 def format_mix(mix: dict[str, float]) -> str:
@@ -105,18 +111,7 @@ DEPTH_TERMS = ("level3", "level2", "level1", "speculative2", "speculative1", "re
 
 def parse_loss_weights(text: str) -> dict[str, float]:
     """"refined=4,level3=0.25" -> {"refined": 4.0, "level3": 0.25} (terms of :data:`DEPTH_TERMS`)."""
-    out: dict[str, float] = {}
-    for part in filter(None, (p.strip() for p in text.split(","))):
-        name, _, value = part.partition("=")
-        if name not in DEPTH_TERMS:
-            raise argparse.ArgumentTypeError(f"unknown loss term {name!r} in --loss-weights (use {', '.join(DEPTH_TERMS)})")
-        try:
-            out[name] = float(value)
-        except ValueError as exc:
-            raise argparse.ArgumentTypeError(f"--loss-weights {part!r}: expected TERM=WEIGHT") from exc
-        if not (out[name] >= 0 and math.isfinite(out[name])):
-            raise argparse.ArgumentTypeError(f"--loss-weights {part!r}: weights must be finite and >= 0")
-    return out
+    return _parse_named_weights(text, DEPTH_TERMS, "--loss-weights", "loss term")
 
 
 #: How parsed values of this parser's own types are written into a config file.
