@@ -102,3 +102,45 @@ def test_hypothesis_offsets_are_the_ddr_coefficients_times_the_cd_offsets() -> N
     # A hypothesis far outside the interval is clamped to +-2 zeta_max.
     far = ddr.offsets_of(torch.full((1, 1, 6, 7), 19.9), torch.full((1, 1, 6, 7), 1.01), d_min, d_max)
     assert torch.all(far == -10.0)
+
+
+def test_interval_cap_limits_a_loose_bracket_per_image_and_leaves_a_tight_one() -> None:
+    torch.manual_seed(0)
+    paper = DifferentiableDepthRange(4, 0.05, 0.5, 5.0).eval()
+    capped = DifferentiableDepthRange(4, 0.05, 0.5, 5.0, interval_cap=1.0).eval()
+    capped.load_state_dict(paper.state_dict())
+    # Image 0: a loose bracket (1/1 - 1/20 = 0.95 against a mean inverse centre of ~0.29);
+    # image 1: a tight one (1/2.5 - 1/4 = 0.15 < 1.0 x ~0.29): only image 0 is capped.
+    depth_up = torch.cat([torch.full((1, 1, 5, 6), 3.0), torch.full((1, 1, 5, 6), 3.0)]) + 0.5 * torch.rand(2, 1, 5, 6)
+    conf = torch.rand(2, 1, 5, 6)
+    d_min, d_max = torch.tensor([1.0, 2.5]), torch.tensor([20.0, 4.0])
+    with torch.no_grad():
+        hyp_paper, coeff = paper(depth_up, conf, d_min, d_max)
+        hyp_capped, coeff_capped = capped(depth_up, conf, d_min, d_max)
+        offsets = capped.offsets_of(hyp_capped, depth_up, d_min, d_max)
+    assert torch.equal(coeff, coeff_capped)
+    assert torch.equal(hyp_paper[1], hyp_capped[1])  # tight bracket: the paper's unit
+    inv_c = 1.0 / depth_up[0]
+    unit = float(inv_c.mean())  # cap 1.0 x the mean inverse centre depth
+    expect = inv_c + 0.05 * unit * coeff[0] * capped.offsets.reshape(-1, 1, 1)
+    assert torch.allclose(1.0 / hyp_capped[0], expect, rtol=1e-5)
+    assert not torch.allclose(hyp_paper[0], hyp_capped[0])
+    # The regulariser's offset channel is in the same (capped) unit: A_l * o_s again.
+    assert torch.allclose(offsets[:, 0], coeff_capped * capped.offsets.reshape(1, -1, 1, 1), atol=1e-4)
+    # A cap above every bracket changes nothing.
+    loose = DifferentiableDepthRange(4, 0.05, 0.5, 5.0, interval_cap=100.0).eval()
+    loose.load_state_dict(paper.state_dict())
+    with torch.no_grad():
+        assert torch.equal(loose(depth_up, conf, d_min, d_max)[0], hyp_paper)
+
+
+def test_interval_cap_is_validated() -> None:
+    import pytest
+
+    from zipmvs_ros.errors import ConfigError
+    from zipmvs_ros.model.config import ZipMVSConfig
+
+    assert ZipMVSConfig(interval_cap=1.25).interval_cap == 1.25
+    for bad in (-1.0, float("nan"), float("inf")):
+        with pytest.raises(ConfigError, match="interval_cap"):
+            ZipMVSConfig(interval_cap=bad)

@@ -5,6 +5,7 @@ Tuples indexed "(l1, l2, l3)" hold one value per level, "(l2, l1)" one per DDR/G
 """
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, fields
 from typing import Any
 
@@ -37,6 +38,13 @@ class ZipMVSConfig:
     ddr_spacing: str = "adaptive"
     zeta_min: float = 0.5
     zeta_max: float = 5.0
+    # DDR's base interval is theta_l (1/d_min - 1/d_max): a share of the inverse depth bracket the
+    # caller gives, so a loose bracket widens every level-2/1 interval whatever the network's
+    # uncertainty (Middlebury's calibrated ranges span 0.6-2.1 times a scene's median inverse
+    # depth). With interval_cap > 0 the bracket term is capped, per image, at interval_cap times
+    # the mean inverse depth of the level's centre; brackets below that keep the paper's unit.
+    # 0: the paper's unit everywhere (docs/precision.md).
+    interval_cap: float = 0.0
     # Levels 2 and 1: give the regulariser, beside the cost, each hypothesis's inverse-depth
     # offset from the level's centre in units of the level's base interval (A_l * o_s for the DDR
     # hypotheses, wherever the GDS one falls). The 5 hypotheses are unevenly and per-pixel
@@ -86,6 +94,8 @@ class ZipMVSConfig:
             raise ConfigError(f"source_features must be one of {SOURCE_FEATURE_MODES}")
         if not 0.0 < self.zeta_min <= self.zeta_max:
             raise ConfigError("need 0 < zeta_min <= zeta_max")
+        if not (math.isfinite(self.interval_cap) and self.interval_cap >= 0.0):
+            raise ConfigError(f"interval_cap must be finite and >= 0 (0: off), got {self.interval_cap}")
         if any(t <= 0 for t in self.theta_init):
             raise ConfigError("theta_init must be positive")
         if any(d < 1 for d in self.gds_directions) or self.gds_samples < 2:

@@ -78,12 +78,17 @@ class DifferentiableDepthRange(nn.Module):
 
     With ``spacing="fixed"`` (the ablation) the offsets are uniform in [-1, 1], A_l = 1 and theta
     stays at its initial value: a fixed-width band around the previous depth.
+
+    With ``interval_cap`` c > 0 the bracket term (1/d_min - 1/d_max) is, per image, at most c times
+    the mean inverse depth of the centre (:meth:`bracket_unit`).
     """
 
-    def __init__(self, num: int, theta_init: float, zeta_min: float, zeta_max: float, spacing: str = "adaptive") -> None:
+    def __init__(self, num: int, theta_init: float, zeta_min: float, zeta_max: float, spacing: str = "adaptive",
+                 interval_cap: float = 0.0) -> None:
         super().__init__()
         self.num = num
         self.spacing = spacing
+        self.interval_cap = float(interval_cap)
         self.theta = nn.Parameter(torch.tensor(float(theta_init)))
         self.theta_init = float(theta_init)
         self.arnet = ARNet(zeta_min, zeta_max)
@@ -115,16 +120,32 @@ class DifferentiableDepthRange(nn.Module):
         inv_far = _bcast(1.0 / d_max, 4)
         inv_center = 1.0 / depth_up.clamp_min(1e-6)
         offsets = self.offsets.to(depth_up.dtype).reshape(1, -1, 1, 1)
-        inv = inv_center + theta * (inv_near - inv_far) * coeff * offsets
+        inv = inv_center + theta * self.bracket_unit(inv_center, d_min, d_max) * coeff * offsets
         inv = torch.maximum(torch.minimum(inv, inv_near), inv_far)
         return 1.0 / inv, coeff
+
+    def bracket_unit(self, inv_center: torch.Tensor, d_min: torch.Tensor, d_max: torch.Tensor) -> torch.Tensor:
+        """The inverse-depth span the interval scale theta multiplies: 1/d_min - 1/d_max, capped
+        per image at ``interval_cap`` times the mean of ``inv_center`` when the cap is on.
+
+        Args:
+            inv_center: (B, 1, H, W) inverse depth of the centre; d_min, d_max: (B,).
+
+        Returns:
+            (B, 1, 1, 1).
+        """
+        span = _bcast(1.0 / d_min, 4) - _bcast(1.0 / d_max, 4)
+        if self.interval_cap <= 0:
+            return span
+        scene = inv_center.detach().mean(dim=(1, 2, 3), keepdim=True)
+        return torch.minimum(span.to(inv_center.dtype), self.interval_cap * scene)
 
     def offsets_of(
         self, hypotheses: torch.Tensor, depth_up: torch.Tensor, d_min: torch.Tensor, d_max: torch.Tensor
     ) -> torch.Tensor:
         """Each hypothesis's inverse-depth offset from the centre in units of the base interval.
 
-        (1/d_j - 1/U(D_{l+1})) / (|theta_l| (1/d_min - 1/d_max)): A_l * o_s for the DDR
+        (1/d_j - 1/U(D_{l+1})) / (|theta_l| :meth:`bracket_unit`): A_l * o_s for the DDR
         hypotheses, the speculated depth's own offset for GDS's. The scale is not differentiated
         (it only normalises an input); values are clamped to +-2 zeta_max.
 
@@ -135,7 +156,8 @@ class DifferentiableDepthRange(nn.Module):
             (B, 1, D, H, W) offsets, a channel to concatenate to the cost volume.
         """
         theta = self.theta.detach().abs() if self.spacing == "adaptive" else torch.tensor(self.theta_init)
-        unit = theta.to(hypotheses.dtype).clamp_min(1e-6) * (_bcast(1.0 / d_min, 4) - _bcast(1.0 / d_max, 4))
-        offset = (1.0 / hypotheses - 1.0 / depth_up.clamp_min(1e-6)) / unit
+        inv_center = 1.0 / depth_up.clamp_min(1e-6)
+        unit = theta.to(hypotheses.dtype).clamp_min(1e-6) * self.bracket_unit(inv_center, d_min, d_max)
+        offset = (1.0 / hypotheses - inv_center) / unit
         bound = 2.0 * self.arnet.zeta_max
         return offset.clamp(-bound, bound).unsqueeze(1)

@@ -128,7 +128,8 @@ class ZipMVS(nn.Module):
         self.ddr = nn.ModuleDict(
             {
                 str(lvl): DifferentiableDepthRange(
-                    cfg.ddr_hypotheses[2 - lvl], cfg.theta_init[2 - lvl], cfg.zeta_min, cfg.zeta_max, cfg.ddr_spacing
+                    cfg.ddr_hypotheses[2 - lvl], cfg.theta_init[2 - lvl], cfg.zeta_min, cfg.zeta_max, cfg.ddr_spacing,
+                    cfg.interval_cap,
                 )
                 for lvl in (2, 1)
             }
