@@ -5,6 +5,7 @@ import pytest
 import torch
 
 from zipmvs_ros.errors import CheckpointError
+from zipmvs_ros.model.config import ZipMVSConfig
 from zipmvs_ros.model.zipmvs import ZipMVS
 from zipmvs_ros.training.weight_average import average_states, interpolate_state
 
@@ -43,7 +44,8 @@ def test_cli_scores_each_alpha_and_exports_the_best(tmp_path) -> None:  # type: 
 
     torch.manual_seed(0)
     save_checkpoint(tmp_path / "a.pt", ZipMVS())
-    save_checkpoint(tmp_path / "b.pt", ZipMVS())
+    # B was fine-tuned with a setting that leaves the weights' shapes alone: every alpha runs with it.
+    save_checkpoint(tmp_path / "b.pt", ZipMVS(ZipMVSConfig(interval_cap=1.25)))
     out = tmp_path / "best.pt"
     rc = main(["--a", str(tmp_path / "a.pt"), "--b", str(tmp_path / "b.pt"), "--alphas", "0,1",
                "--run-dir", str(tmp_path / "run"), "--size", "64x80", "--train-scenes", "2", "--val-scenes", "1",
@@ -53,7 +55,13 @@ def test_cli_scores_each_alpha_and_exports_the_best(tmp_path) -> None:  # type: 
     assert set(results) == {"0.0", "1.0"}
     best = max(results, key=lambda k: results[k]["score"])
     assert read_checkpoint(out)["metadata"]["interpolation"]["alpha"] == float(best)
-    load_model(out)
+    assert load_model(out).config.interval_cap == 1.25
+    assert load_model(tmp_path / "run" / "alpha_0.0.pt").config.interval_cap == 1.25
+    # A checkpoint of another architecture is refused with a message, not a traceback.
+    save_checkpoint(tmp_path / "c.pt", ZipMVS(ZipMVSConfig(hypothesis_offsets=True)))
+    assert main(["--a", str(tmp_path / "a.pt"), "--b", str(tmp_path / "c.pt"), "--alphas", "0",
+                 "--run-dir", str(tmp_path / "run3"), "--size", "64x80", "--train-scenes", "2", "--val-scenes", "1",
+                 "--views", "3", "--batch-size", "1", "--threads", "1"]) != 0
     assert main(["--a", str(tmp_path / "a.pt"), "--b", str(tmp_path / "b.pt"), "--alphas", "x",
                  "--run-dir", str(tmp_path / "run2")]) != 0
 

@@ -5,7 +5,9 @@ BatchNorm statistics are re-estimated over --bn-recalibrate training batches, an
 scored on the validation sets zipmvs-train builds from the same data flags (synthetic validation
 scenes, held-back Middlebury scenes, held-back 7-Scenes block). Every candidate is written to
 RUN_DIR/alpha_<alpha>.pt, the scores to RUN_DIR/interpolation.json, and the best (mean
-"within 2 %", the training run's selection score) is copied to --export.
+"within 2 %", the training run's selection score) is copied to --export. The network is built
+with the first --b checkpoint's config (so a fine-tune's settings such as interval_cap apply to
+every alpha); A's weights must fit that architecture.
 
 Example (A = the starting weights, B = a fine-tuned run's best):
     zipmvs-interpolate --a zipmvs_ros/weights/zipmvs.pt --b runs/mixed/best.pt --alphas 0,0.5,1 \\
@@ -29,6 +31,7 @@ from zipmvs_ros.model.checkpoint import read_checkpoint, save_checkpoint
 from zipmvs_ros.tools import train as train_tool
 from zipmvs_ros.tools.cli_common import fail, setup_logging
 from zipmvs_ros.tools.run_config import parse_with_config
+from zipmvs_ros.model.config import ZipMVSConfig
 from zipmvs_ros.model.zipmvs import ZipMVS
 from zipmvs_ros.training.trainer import (
     RECALIBRATION_SEED_OFFSET,
@@ -82,16 +85,24 @@ def main(argv: list[str] | None = None) -> int:
         if not data.val:
             raise ConfigError("no validation set: give --val-scenes > 0, --middlebury or --sevenscenes")
         state_a = read_checkpoint(args.a)["state_dict"]
-        state_b = average_states([read_checkpoint(path)["state_dict"] for path in args.b])
+        payloads_b = [read_checkpoint(path) for path in args.b]
+        state_b = average_states([payload["state_dict"] for payload in payloads_b])
+        try:
+            config = ZipMVSConfig.from_dict(payloads_b[0]["config"])
+        except (ConfigError, TypeError) as exc:
+            raise ConfigError(f"{args.b[0]} holds an invalid config: {exc}") from exc
         settings = TrainSettings(steps=1, batch_size=args.batch_size, workers=0, seed=args.seed,
                                  part_weights=tuple(data.weights) if len(data.weights) > 1 else ())
         device = torch.device(args.device)
-        model = ZipMVS().to(device)
+        model = ZipMVS(config).to(device)
         args.run_dir.mkdir(parents=True, exist_ok=True)
         results: dict[str, dict] = {}
         best: tuple[float, Path] | None = None
         for alpha in alphas:
-            model.load_state_dict(interpolate_state(state_a, state_b, alpha))
+            try:
+                model.load_state_dict(interpolate_state(state_a, state_b, alpha))
+            except RuntimeError as exc:
+                raise ConfigError(f"the checkpoints do not share one architecture ({args.b[0]}'s config): {exc}") from exc
             if args.bn_recalibrate > 0:
                 seed_everything(args.seed)  # the same recalibration batches (crops, sources) for every alpha
                 loader = make_loader(data.train, settings, 0, seed_offset=RECALIBRATION_SEED_OFFSET, workers=0)
