@@ -245,3 +245,18 @@ def test_loss_weights_reweight_the_named_depth_terms_only() -> None:
     for bad in ("slot1=1", "refined=-1", "refined=x", "refined=nan"):
         with pytest.raises(SystemExit):
             train.parse_run(["--run-dir", "r", "--loss-weights", bad])
+
+
+def test_interval_cap_comes_from_the_flag_else_the_initial_weights(tmp_path: Path) -> None:
+    from zipmvs_ros.model.checkpoint import save_checkpoint
+    from zipmvs_ros.model.config import ZipMVSConfig
+    from zipmvs_ros.model.zipmvs import ZipMVS
+
+    capped = save_checkpoint(tmp_path / "capped.pt", ZipMVS(ZipMVSConfig(interval_cap=1.25)))
+    plain = save_checkpoint(tmp_path / "plain.pt", ZipMVS())
+    cap = lambda *flags: train._interval_cap(train.parse_run(["--run-dir", "r", *flags]).options)  # noqa: E731
+    assert cap() == 0.0
+    assert cap("--init", str(capped)) == 1.25  # fine-tuning the shipped weights keeps their cap
+    assert cap("--init", str(plain)) == 0.0
+    assert cap("--init", str(capped), "--interval-cap", "0") == 0.0  # the flag wins
+    assert cap("--interval-cap", "2") == 2.0
