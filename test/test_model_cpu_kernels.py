@@ -471,12 +471,13 @@ def test_folded_network_with_hypothesis_offsets_gives_the_eager_depth(kernels: c
     torch.testing.assert_close(fused.confidence, eager.confidence, rtol=1e-4, atol=1e-4)
 
 
-def test_network_with_an_interval_cap_gives_the_eager_depth_on_the_kernels(kernels: ck.CpuKernels) -> None:
+@pytest.mark.parametrize("cap", [{"interval_cap": 1.0}, {"interval_cap_px": 5.0}], ids=["relative", "pixels"])
+def test_network_with_an_interval_cap_gives_the_eager_depth_on_the_kernels(kernels: ck.CpuKernels, cap: dict) -> None:
     """The capped DDR unit (Python beside ARNet's kernel head) gives the same depth on both paths,
-    and with this loose bracket (0.5-6 m) the cap is active."""
+    and with this loose bracket (0.5-6 m, about 20 px of disparity) the cap is active."""
     torch.manual_seed(0)
     plain = fold_batchnorm(ZipMVS(ZipMVSConfig()).eval())
-    capped = fold_batchnorm(ZipMVS(ZipMVSConfig(interval_cap=1.0)).eval())
+    capped = fold_batchnorm(ZipMVS(ZipMVSConfig(**cap)).eval())
     capped.load_state_dict(plain.state_dict())
     eager = predict(capped, *_inputs())
     assert not torch.allclose(eager.depth, predict(plain, *_inputs()).depth)

@@ -144,3 +144,50 @@ def test_interval_cap_is_validated() -> None:
     for bad in (-1.0, float("nan"), float("inf")):
         with pytest.raises(ConfigError, match="interval_cap"):
             ZipMVSConfig(interval_cap=bad)
+
+
+def test_disparity_gain_of_a_rectified_pair_is_focal_times_baseline() -> None:
+    from zipmvs_ros.model.cost_volume import level_intrinsics, make_geometry
+    from zipmvs_ros.model.hypotheses import disparity_gain
+
+    f, baseline = 300.0, 0.2
+    K = torch.tensor([[f, 0.0, 79.5], [0.0, f, 63.5], [0.0, 0.0, 1.0]])
+    src_T_ref = torch.eye(4)
+    src_T_ref[0, 3] = -baseline  # the source sits 0.2 m to the right: disparity f B / z pixels
+    for level, (h, w) in ((1, (64, 80)), (2, (32, 40))):
+        K_l = level_intrinsics(K, level)[None]
+        geom = make_geometry(K_l, K_l, src_T_ref[None], (h, w), (h, w))
+        inv = torch.rand(1, 1, h, w) * 0.5 + 0.2
+        gain = disparity_gain(geom.rays, geom.offset, inv, float(2**level))
+        assert torch.allclose(gain, torch.full_like(gain, f * baseline), rtol=1e-4)  # input pixels per 1/m
+    # A point behind the source has no gain (no cap there).
+    behind = disparity_gain(torch.tensor([[[0.0], [0.0], [1.0]]]), torch.tensor([[[0.0], [0.0], [-2.0]]]),
+                            torch.ones(1, 1, 1, 1), 2.0)
+    assert float(behind) == 0.0
+
+
+def test_interval_cap_px_limits_the_bracket_to_that_many_pixels_of_disparity() -> None:
+    import pytest
+
+    from zipmvs_ros.errors import ConfigError
+
+    torch.manual_seed(0)
+    paper = DifferentiableDepthRange(4, 0.05, 0.5, 5.0).eval()
+    capped = DifferentiableDepthRange(4, 0.05, 0.5, 5.0, interval_cap_px=30.0).eval()
+    capped.load_state_dict(paper.state_dict())
+    depth_up = torch.full((1, 1, 5, 6), 3.0)
+    conf = torch.rand(1, 1, 5, 6)
+    d_min, d_max = torch.tensor([1.0]), torch.tensor([20.0])  # span 0.95 / m
+    gain = torch.full((1, 1, 5, 6), 60.0)  # 60 px per 1/m: the bracket spans 57 px, capped at 30
+    gain[..., 0] = 10.0  # 9.5 px: under the cap
+    gain[..., 1] = 0.0  # no parallax: no cap
+    with torch.no_grad():
+        hyp_paper, coeff = paper(depth_up, conf, d_min, d_max)
+        hyp, _ = capped(depth_up, conf, d_min, d_max, gain=gain)
+    unit = torch.minimum(torch.tensor(0.95), 30.0 / gain.clamp_min(1e-12))
+    unit[..., 1] = 0.95
+    expect = 1.0 / 3.0 + 0.05 * unit * coeff * capped.offsets.reshape(1, -1, 1, 1)
+    assert torch.allclose(1.0 / hyp, expect, rtol=1e-5)
+    assert torch.equal(hyp[..., :2], hyp_paper[..., :2])
+    with pytest.raises(ConfigError, match="disparity gain"):
+        capped(depth_up, conf, d_min, d_max)

@@ -252,11 +252,13 @@ def test_interval_cap_comes_from_the_flag_else_the_initial_weights(tmp_path: Pat
     from zipmvs_ros.model.config import ZipMVSConfig
     from zipmvs_ros.model.zipmvs import ZipMVS
 
-    capped = save_checkpoint(tmp_path / "capped.pt", ZipMVS(ZipMVSConfig(interval_cap=1.25)))
+    capped = save_checkpoint(tmp_path / "capped.pt", ZipMVS(ZipMVSConfig(interval_cap=1.25, interval_cap_px=90.0)))
     plain = save_checkpoint(tmp_path / "plain.pt", ZipMVS())
-    cap = lambda *flags: train._interval_cap(train.parse_run(["--run-dir", "r", *flags]).options)  # noqa: E731
-    assert cap() == 0.0
-    assert cap("--init", str(capped)) == 1.25  # fine-tuning the shipped weights keeps their cap
-    assert cap("--init", str(plain)) == 0.0
-    assert cap("--init", str(capped), "--interval-cap", "0") == 0.0  # the flag wins
-    assert cap("--interval-cap", "2") == 2.0
+    caps = lambda *flags: train._interval_caps(train.parse_run(["--run-dir", "r", *flags]).options)  # noqa: E731
+    assert caps() == {"interval_cap": 0.0, "interval_cap_px": 0.0}
+    # Fine-tuning weights that carry caps keeps them.
+    assert caps("--init", str(capped)) == {"interval_cap": 1.25, "interval_cap_px": 90.0}
+    assert caps("--init", str(plain)) == {"interval_cap": 0.0, "interval_cap_px": 0.0}
+    # A flag wins over the checkpoint, for its own cap only.
+    assert caps("--init", str(capped), "--interval-cap", "0") == {"interval_cap": 0.0, "interval_cap_px": 90.0}
+    assert caps("--interval-cap-px", "100") == {"interval_cap": 0.0, "interval_cap_px": 100.0}

@@ -45,6 +45,11 @@ class ZipMVSConfig:
     # the mean inverse depth of the level's centre; brackets below that keep the paper's unit.
     # 0: the paper's unit everywhere (docs/precision.md).
     interval_cap: float = 0.0
+    # The same cap in pixels: per pixel, the bracket term is at most the inverse-depth step that
+    # moves the pixel's projection interval_cap_px input pixels in its most sensitive source view
+    # (at the centre's depth). Scale-aware where interval_cap is not: a smaller input has fewer
+    # pixels per bracket. 0: off.
+    interval_cap_px: float = 0.0
     # Levels 2 and 1: give the regulariser, beside the cost, each hypothesis's inverse-depth
     # offset from the level's centre in units of the level's base interval (A_l * o_s for the DDR
     # hypotheses, wherever the GDS one falls). The 5 hypotheses are unevenly and per-pixel
@@ -94,8 +99,10 @@ class ZipMVSConfig:
             raise ConfigError(f"source_features must be one of {SOURCE_FEATURE_MODES}")
         if not 0.0 < self.zeta_min <= self.zeta_max:
             raise ConfigError("need 0 < zeta_min <= zeta_max")
-        if not (math.isfinite(self.interval_cap) and self.interval_cap >= 0.0):
-            raise ConfigError(f"interval_cap must be finite and >= 0 (0: off), got {self.interval_cap}")
+        for name in ("interval_cap", "interval_cap_px"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0.0):
+                raise ConfigError(f"{name} must be finite and >= 0 (0: off), got {value}")
         if any(t <= 0 for t in self.theta_init):
             raise ConfigError("theta_init must be positive")
         if any(d < 1 for d in self.gds_directions) or self.gds_samples < 2:

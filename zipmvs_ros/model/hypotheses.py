@@ -7,6 +7,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from zipmvs_ros.errors import ConfigError
 from zipmvs_ros.model.cpu_kernels import CpuKernels, one_input_block, one_output_conv
 from zipmvs_ros.model.layers import ConvBnReLU
 
@@ -40,6 +41,27 @@ def central_dense_offsets(n: int, device: torch.device | None = None, dtype: tor
     """Central-Densely offsets o_s = sign(x_s) * x_s^2 for x_s = linspace(-1, 1, n). Shape (n,)."""
     x = torch.linspace(-1.0, 1.0, n, device=device, dtype=dtype)
     return torch.sign(x) * x * x
+
+
+def disparity_gain(rays: torch.Tensor, offset: torch.Tensor, inv_depth: torch.Tensor, stride: float) -> torch.Tensor:
+    """How far one source's projection of each reference pixel moves per unit of inverse depth, in
+    input pixels: |d q / d rho| at rho = ``inv_depth``, for q(rho) = pi(a + rho b) with a the pixel's
+    ray and b the translation term of :func:`cost_volume.make_geometry` (a = K_s R K_r^-1 p,
+    b = K_s t, both at the level). Zero where the point would be behind the source.
+
+    Args:
+        rays: (B, 3, h*w) a; offset: (B, 3, 1) b; inv_depth: (B, 1, h, w); stride: input pixels per
+            level pixel (2^level).
+
+    Returns:
+        (B, 1, h, w).
+    """
+    b, _, h, w = inv_depth.shape
+    rho = inv_depth.reshape(b, 1, h * w).to(rays.dtype)
+    z = rays[:, 2:3] + rho * offset[:, 2:3]  # (B, 1, HW)
+    flow = offset[:, :2] * rays[:, 2:3] - rays[:, :2] * offset[:, 2:3]  # (B, 2, HW)
+    gain = flow.norm(dim=1, keepdim=True) / z.clamp_min(1e-6) ** 2 * stride
+    return torch.where(z > 1e-6, gain, torch.zeros_like(gain)).reshape(b, 1, h, w).to(inv_depth.dtype)
 
 
 class ARNet(nn.Module):
@@ -80,15 +102,18 @@ class DifferentiableDepthRange(nn.Module):
     stays at its initial value: a fixed-width band around the previous depth.
 
     With ``interval_cap`` c > 0 the bracket term (1/d_min - 1/d_max) is, per image, at most c times
-    the mean inverse depth of the centre (:meth:`bracket_unit`).
+    the mean inverse depth of the centre; with ``interval_cap_px`` p > 0, per pixel, at most the
+    inverse-depth step that moves the pixel's projection p input pixels in its most sensitive
+    source view (:meth:`bracket_unit`).
     """
 
     def __init__(self, num: int, theta_init: float, zeta_min: float, zeta_max: float, spacing: str = "adaptive",
-                 interval_cap: float = 0.0) -> None:
+                 interval_cap: float = 0.0, interval_cap_px: float = 0.0) -> None:
         super().__init__()
         self.num = num
         self.spacing = spacing
         self.interval_cap = float(interval_cap)
+        self.interval_cap_px = float(interval_cap_px)
         self.theta = nn.Parameter(torch.tensor(float(theta_init)))
         self.theta_init = float(theta_init)
         self.arnet = ARNet(zeta_min, zeta_max)
@@ -102,12 +127,15 @@ class DifferentiableDepthRange(nn.Module):
         d_min: torch.Tensor,
         d_max: torch.Tensor,
         kernels: CpuKernels | None = None,
+        gain: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Args:
             depth_up: (B, 1, H, W) previous-level depth, bilinearly upsampled to this level.
             confidence_up: (B, 1, H, W) previous-level confidence, upsampled.
             d_min, d_max: (B,).
             kernels: the fused CPU kernels (inference only; ARNet's head runs there).
+            gain: (B, 1, H, W) :func:`disparity_gain` at the centre, largest over the sources
+                (needed by ``interval_cap_px``).
 
         Returns:
             hypotheses (B, n, H, W) depths, and the coefficient map A (B, 1, H, W).
@@ -120,28 +148,40 @@ class DifferentiableDepthRange(nn.Module):
         inv_far = _bcast(1.0 / d_max, 4)
         inv_center = 1.0 / depth_up.clamp_min(1e-6)
         offsets = self.offsets.to(depth_up.dtype).reshape(1, -1, 1, 1)
-        inv = inv_center + theta * self.bracket_unit(inv_center, d_min, d_max) * coeff * offsets
+        inv = inv_center + theta * self.bracket_unit(inv_center, d_min, d_max, gain) * coeff * offsets
         inv = torch.maximum(torch.minimum(inv, inv_near), inv_far)
         return 1.0 / inv, coeff
 
-    def bracket_unit(self, inv_center: torch.Tensor, d_min: torch.Tensor, d_max: torch.Tensor) -> torch.Tensor:
+    def bracket_unit(self, inv_center: torch.Tensor, d_min: torch.Tensor, d_max: torch.Tensor,
+                     gain: torch.Tensor | None = None) -> torch.Tensor:
         """The inverse-depth span the interval scale theta multiplies: 1/d_min - 1/d_max, capped
-        per image at ``interval_cap`` times the mean of ``inv_center`` when the cap is on.
+        per image at ``interval_cap`` times the mean of ``inv_center`` and per pixel at
+        ``interval_cap_px`` / ``gain`` when those caps are on (no cap where the gain is 0).
 
         Args:
-            inv_center: (B, 1, H, W) inverse depth of the centre; d_min, d_max: (B,).
+            inv_center: (B, 1, H, W) inverse depth of the centre; d_min, d_max: (B,);
+            gain: (B, 1, H, W) input pixels per unit inverse depth (:func:`disparity_gain`).
 
         Returns:
-            (B, 1, 1, 1).
+            (B, 1, 1, 1), or (B, 1, H, W) with the pixel cap.
+
+        Raises:
+            ConfigError: the pixel cap is on and no gain is given.
         """
-        span = _bcast(1.0 / d_min, 4) - _bcast(1.0 / d_max, 4)
-        if self.interval_cap <= 0:
-            return span
-        scene = inv_center.detach().mean(dim=(1, 2, 3), keepdim=True)
-        return torch.minimum(span.to(inv_center.dtype), self.interval_cap * scene)
+        span = (_bcast(1.0 / d_min, 4) - _bcast(1.0 / d_max, 4)).to(inv_center.dtype)
+        if self.interval_cap > 0:
+            span = torch.minimum(span, self.interval_cap * inv_center.detach().mean(dim=(1, 2, 3), keepdim=True))
+        if self.interval_cap_px > 0:
+            if gain is None:
+                raise ConfigError("interval_cap_px needs the disparity gain of the sources")
+            g = gain.detach()
+            per_pixel = torch.where(g > 0, self.interval_cap_px / g.clamp_min(1e-12), torch.full_like(g, float("inf")))
+            span = torch.minimum(span, per_pixel)
+        return span
 
     def offsets_of(
-        self, hypotheses: torch.Tensor, depth_up: torch.Tensor, d_min: torch.Tensor, d_max: torch.Tensor
+        self, hypotheses: torch.Tensor, depth_up: torch.Tensor, d_min: torch.Tensor, d_max: torch.Tensor,
+        gain: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Each hypothesis's inverse-depth offset from the centre in units of the base interval.
 
@@ -150,14 +190,15 @@ class DifferentiableDepthRange(nn.Module):
         (it only normalises an input); values are clamped to +-2 zeta_max.
 
         Args:
-            hypotheses: (B, D, H, W) depths; depth_up: (B, 1, H, W) the centre; d_min, d_max: (B,).
+            hypotheses: (B, D, H, W) depths; depth_up: (B, 1, H, W) the centre; d_min, d_max: (B,);
+            gain: as for :meth:`forward`.
 
         Returns:
             (B, 1, D, H, W) offsets, a channel to concatenate to the cost volume.
         """
         theta = self.theta.detach().abs() if self.spacing == "adaptive" else torch.tensor(self.theta_init)
         inv_center = 1.0 / depth_up.clamp_min(1e-6)
-        unit = theta.to(hypotheses.dtype).clamp_min(1e-6) * self.bracket_unit(inv_center, d_min, d_max)
+        unit = theta.to(hypotheses.dtype).clamp_min(1e-6) * self.bracket_unit(inv_center, d_min, d_max, gain)
         offset = (1.0 / hypotheses - inv_center) / unit
         bound = 2.0 * self.arnet.zeta_max
         return offset.clamp(-bound, bound).unsqueeze(1)

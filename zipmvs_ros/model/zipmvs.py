@@ -26,7 +26,7 @@ from zipmvs_ros.model.cost_volume import (
 )
 from zipmvs_ros.model.fpn import FeaturePyramid
 from zipmvs_ros.model.gds import DepthSpeculator
-from zipmvs_ros.model.hypotheses import DifferentiableDepthRange, uniform_inverse_hypotheses
+from zipmvs_ros.model.hypotheses import DifferentiableDepthRange, disparity_gain, uniform_inverse_hypotheses
 from zipmvs_ros.model.refine import DepthRefinement
 from zipmvs_ros.model.regression import hypothesis_confidence, regress_depth
 from zipmvs_ros.model.regularization import CostRegularization
@@ -129,7 +129,7 @@ class ZipMVS(nn.Module):
             {
                 str(lvl): DifferentiableDepthRange(
                     cfg.ddr_hypotheses[2 - lvl], cfg.theta_init[2 - lvl], cfg.zeta_min, cfg.zeta_max, cfg.ddr_spacing,
-                    cfg.interval_cap,
+                    cfg.interval_cap, cfg.interval_cap_px,
                 )
                 for lvl in (2, 1)
             }
@@ -253,6 +253,19 @@ class ZipMVS(nn.Module):
         assert weighted_sum is not None and weight_sum is not None
         return weighted_sum / weight_sum.clamp_min(1e-6).unsqueeze(2), used_weights
 
+    @staticmethod
+    def _disparity_gain(level: int, depth_up: torch.Tensor, Ks: torch.Tensor, src_T_ref: torch.Tensor) -> torch.Tensor:
+        """Input pixels per unit inverse depth at each level pixel's centre depth, largest over
+        the source views (:func:`hypotheses.disparity_gain`). Returns (B, 1, h, w)."""
+        size = tuple(depth_up.shape[2:])
+        K_l = level_intrinsics(Ks, level)
+        inv = 1.0 / depth_up.detach().clamp_min(1e-6)
+        gain = torch.zeros_like(inv)
+        for i in range(src_T_ref.shape[1]):
+            geom = make_geometry(K_l[:, 0], K_l[:, i + 1], src_T_ref[:, i], size, size)
+            gain = torch.maximum(gain, disparity_gain(geom.rays, geom.offset, inv, float(2**level)))
+        return gain
+
     def _cpu_kernels(self, images: torch.Tensor) -> CpuKernels | None:
         """The fused CPU kernels when enabled and applicable to this forward, else None."""
         if not self.use_cpu_kernels or torch.is_grad_enabled():
@@ -312,7 +325,8 @@ class ZipMVS(nn.Module):
             size = tuple(feat.shape[2:])
             depth_up = F.interpolate(depth, size=size, mode="bilinear", align_corners=False)
             conf_up = F.interpolate(conf, size=size, mode="bilinear", align_corners=False)
-            hyp, coeff = self.ddr[str(level)](depth_up, conf_up, d_min, d_max, kernels)
+            gain = self._disparity_gain(level, depth_up, Ks, src_T_ref) if cfg.interval_cap_px > 0 else None
+            hyp, coeff = self.ddr[str(level)](depth_up, conf_up, d_min, d_max, kernels, gain)
             spec = candidates = direction_prob = None
             if cfg.use_gds:
                 spec, candidates, direction_prob = self.gds[str(level)](feat, depth_up, d_min, d_max, kernels)
@@ -321,7 +335,7 @@ class ZipMVS(nn.Module):
             cost, _ = self._aggregate(level, feat, hyp, src_features, Ks, src_T_ref, weights, kernels)
             src_features.release(level)
             if cfg.hypothesis_offsets:
-                offsets = self.ddr[str(level)].offsets_of(hyp, depth_up, d_min, d_max)
+                offsets = self.ddr[str(level)].offsets_of(hyp, depth_up, d_min, d_max, gain)
                 cost = torch.cat([cost, offsets.to(cost.dtype)], dim=1)
                 del offsets
             depth, conf, prob = self._regress(level, cost, hyp, kernels)

@@ -161,6 +161,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="levels 2 and 1: cap DDR's bracket term 1/d_min - 1/d_max at C times the image's mean inverse "
                         "centre depth (ZipMVSConfig.interval_cap; 0: the paper's unit; default: the --init "
                         "checkpoint's value, else 0)")
+    p.add_argument("--interval-cap-px", type=float, default=None, metavar="P",
+                   help="levels 2 and 1: cap DDR's bracket term per pixel at P input pixels of disparity in the most "
+                        "sensitive source view (ZipMVSConfig.interval_cap_px; 0: off; default: the --init "
+                        "checkpoint's value, else 0)")
     p.add_argument("--bn-recalibrate", type=int, default=0, metavar="N",
                    help="before each validation, re-estimate BatchNorm statistics over N training batches")
     p.add_argument("--gds-choice-loss", action="store_true",
@@ -301,21 +305,19 @@ def _metadata(args: argparse.Namespace, data: TrainingData) -> dict:
     }
 
 
-def _interval_cap(args: argparse.Namespace) -> float:
-    """--interval-cap when given, else the --init checkpoint's interval_cap (the shipped weights
-    carry theirs), else 0."""
-    if args.interval_cap is not None:
-        return float(args.interval_cap)
-    if args.init is not None and Path(args.init).is_file():
-        return float(read_checkpoint(args.init)["config"].get("interval_cap", 0.0))
-    return 0.0
+def _interval_caps(args: argparse.Namespace) -> dict[str, float]:
+    """interval_cap and interval_cap_px: each from its flag when given, else the --init
+    checkpoint's value (weights that carry a cap keep it when fine-tuned), else 0."""
+    init = read_checkpoint(args.init)["config"] if args.init is not None and Path(args.init).is_file() else {}
+    flags = {"interval_cap": args.interval_cap, "interval_cap_px": args.interval_cap_px}
+    return {name: float(flag if flag is not None else init.get(name, 0.0)) for name, flag in flags.items()}
 
 
 def _train(args: argparse.Namespace, data: TrainingData) -> dict[str, float]:
     """Build the Trainer for these arguments (in this process) and run it; returns the last
     validation metrics (empty on data-parallel ranks other than 0)."""
     config = ZipMVSConfig(use_gds=not args.no_gds, ddr_spacing=args.ddr_spacing,
-                          hypothesis_offsets=args.hypothesis_offsets, interval_cap=_interval_cap(args))
+                          hypothesis_offsets=args.hypothesis_offsets, **_interval_caps(args))
     trainer = Trainer(args.run_dir, data.train, data.val or None, _settings(args, data), model_config=config,
                       init_weights=args.init, metadata=_metadata(args, data), export_best=args.export_best)
     return trainer.run(progress=not args.no_progress)
