@@ -37,6 +37,11 @@ def uniform_inverse_hypotheses(
     return (1.0 / inv)[:, :, None, None].expand(-1, -1, hw[0], hw[1]).contiguous()
 
 
+def clamp_inverse_to_range(inv: torch.Tensor, d_min: torch.Tensor, d_max: torch.Tensor) -> torch.Tensor:
+    """Inverse depths (B, ...) clamped to [1/d_max, 1/d_min]; d_min, d_max: (B,)."""
+    return torch.maximum(torch.minimum(inv, _bcast(1.0 / d_min, inv.dim())), _bcast(1.0 / d_max, inv.dim()))
+
+
 def central_dense_offsets(n: int, device: torch.device | None = None, dtype: torch.dtype = torch.float32) -> torch.Tensor:
     """Central-Densely offsets o_s = sign(x_s) * x_s^2 for x_s = linspace(-1, 1, n). Shape (n,)."""
     x = torch.linspace(-1.0, 1.0, n, device=device, dtype=dtype)
@@ -144,13 +149,10 @@ class DifferentiableDepthRange(nn.Module):
             coeff, theta = self.arnet(confidence_up, kernels), self.theta
         else:
             coeff, theta = torch.ones_like(confidence_up), torch.tensor(self.theta_init, dtype=depth_up.dtype)
-        inv_near = _bcast(1.0 / d_min, 4)
-        inv_far = _bcast(1.0 / d_max, 4)
         inv_center = 1.0 / depth_up.clamp_min(1e-6)
         offsets = self.offsets.to(depth_up.dtype).reshape(1, -1, 1, 1)
         inv = inv_center + theta * self.bracket_unit(inv_center, d_min, d_max, gain) * coeff * offsets
-        inv = torch.maximum(torch.minimum(inv, inv_near), inv_far)
-        return 1.0 / inv, coeff
+        return 1.0 / clamp_inverse_to_range(inv, d_min, d_max), coeff
 
     def bracket_unit(self, inv_center: torch.Tensor, d_min: torch.Tensor, d_max: torch.Tensor,
                      gain: torch.Tensor | None = None) -> torch.Tensor:

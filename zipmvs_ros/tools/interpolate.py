@@ -28,11 +28,11 @@ import torch
 
 from zipmvs_ros.errors import ConfigError, ZipMVSError
 from zipmvs_ros.model.checkpoint import read_checkpoint, save_checkpoint
+from zipmvs_ros.model.config import ZipMVSConfig
+from zipmvs_ros.model.zipmvs import ZipMVS
 from zipmvs_ros.tools import train as train_tool
 from zipmvs_ros.tools.cli_common import fail, setup_logging
 from zipmvs_ros.tools.run_config import parse_with_config
-from zipmvs_ros.model.config import ZipMVSConfig
-from zipmvs_ros.model.zipmvs import ZipMVS
 from zipmvs_ros.training.trainer import (
     RECALIBRATION_SEED_OFFSET,
     TrainSettings,

@@ -4,8 +4,8 @@ Runs :func:`training.precision_budget.precision_budget` on Middlebury stereo sce
 the three held back from training), 7-Scenes references from the held-back block and/or
 synthetic validation scenes, prints one table per data group (each stage's share within
 1 / 2 / 5 / 10 %, the counterfactuals with a GT centre, the sensitivities to the DDR interval
-width and to BatchNorm statistics, the oracle hypothesis, the level-1 interval and the slot probabilities with symmetric hypotheses) and writes the whole report as
-JSON with ``--json``. What each entry means is in the module docstring of
+width and to BatchNorm statistics, the oracle hypothesis, the level-1 interval and the slot
+probabilities with symmetric hypotheses) and writes the whole report as JSON with ``--json``. What each entry means is in the module docstring of
 ``zipmvs_ros/training/precision_budget.py`` and in docs/precision.md.
 
 Example:

@@ -41,6 +41,7 @@ import torch
 from torch.nn import functional as F
 
 from zipmvs_ros.errors import ConfigError
+from zipmvs_ros.model.hypotheses import clamp_inverse_to_range
 from zipmvs_ros.model.zipmvs import ZipMVS, ZipMVSOutput
 from zipmvs_ros.training.speculator_report import speculation_replaced_by_input
 
@@ -50,7 +51,9 @@ STAGES = ("level3", "level2", "level1", "level1_bilinear", "refined")
 COUNTERFACTUALS = ("gt_centre_level2", "gt_centre_level1", "gt_centre_and_speculation_level1")
 #: Factors on the DDR offsets of the interval sensitivities (both fine levels, one at a time).
 INTERVAL_FACTORS = (0.7, 1.4)
-SENSITIVITIES = tuple(f"interval_level{lvl}_x{f}" for lvl in (1, 2) for f in INTERVAL_FACTORS) + ("batchnorm_per_image",)
+#: (name, level, factor) of each interval sensitivity.
+INTERVAL_SENSITIVITIES = tuple((f"interval_level{lvl}_x{f}", lvl, f) for lvl in (1, 2) for f in INTERVAL_FACTORS)
+SENSITIVITIES = tuple(name for name, _, _ in INTERVAL_SENSITIVITIES) + ("batchnorm_per_image",)
 
 
 def _at(x: torch.Tensor, size: tuple[int, int], mode: str = "nearest") -> torch.Tensor:
@@ -109,9 +112,7 @@ def interval_scaled(model: ZipMVS, level: int, factor: float) -> Iterator[None]:
         depth_up, d_min, d_max = args[0], args[2], args[3]
         inv_c = 1.0 / depth_up.clamp_min(1e-6)
         inv = inv_c + factor * (1.0 / hypotheses - inv_c)
-        inv_near = (1.0 / d_min).to(inv.dtype).view(-1, 1, 1, 1)
-        inv_far = (1.0 / d_max).to(inv.dtype).view(-1, 1, 1, 1)
-        return 1.0 / torch.maximum(torch.minimum(inv, inv_near), inv_far), coeff
+        return 1.0 / clamp_inverse_to_range(inv, d_min.to(inv.dtype), d_max.to(inv.dtype)), coeff
 
     handle = model.ddr[str(level)].register_forward_hook(scaled)
     try:
@@ -244,12 +245,8 @@ def _sample_stats(model: ZipMVS, batch: dict[str, torch.Tensor], pool: _Pool) ->
             for j in range(prob.shape[1]):
                 pool.add(f"slots/probability/{j}", _np(prob[:, j][v]))
 
-    for name in SENSITIVITIES:
-        if name == "batchnorm_per_image":
-            manager = batchnorm_per_image(model)
-        else:
-            level, factor = name.removeprefix("interval_level").split("_x")
-            manager = interval_scaled(model, int(level), float(factor))
+    managers = [(name, interval_scaled(model, level, factor)) for name, level, factor in INTERVAL_SENSITIVITIES]
+    for name, manager in managers + [("batchnorm_per_image", batchnorm_per_image(model))]:
         with manager:
             sv = _forward(model, batch)
         pool.add(f"sens/{name}/level1", _rel(_at(sv.levels[1].depth, size), gt, valid))

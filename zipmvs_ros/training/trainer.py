@@ -209,9 +209,9 @@ class Trainer:
 
     Files (written by rank 0 alone in data-parallel runs): checkpoint.pt (resumable: weights,
     optimizer, step, the weight average when ``settings.ema_decay`` > 0), train_log.jsonl (one
-    record per step with loss per level, averaged over the ranks), val_log.jsonl (validation metrics per validation set), best.pt
-    and best.json (the weights with the best :func:`selection_score` so far, also copied to
-    ``export_best`` when given), settings.json.
+    record per step with loss per level, averaged over the ranks), val_log.jsonl (validation
+    metrics per validation set), best.pt and best.json (the weights with the best
+    :func:`selection_score` so far, also copied to ``export_best`` when given), settings.json.
 
     ``val_set`` is one dataset or a dict of named datasets (samples may differ in size and view
     count between and within them: they are run one at a time).
