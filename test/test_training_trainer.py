@@ -184,3 +184,54 @@ def test_validation_does_not_shift_the_training_stream(tmp_path: Path) -> None:
     # Validating (BatchNorm batches drawn, augmented and run) after every step, with a weight
     # average scored too, leaves the trained weights exactly as validating only at the end.
     assert all(torch.equal(states[0][k], states[1][k]) for k in states[0])
+
+
+def test_frozen_batchnorm_keeps_the_running_statistics_and_trains_the_rest(tmp_path: Path) -> None:
+    """With freeze_batchnorm the running statistics stay those of the start while the
+    convolutions (and the norms' scale and shift) train; without it the same steps move them.
+    Re-estimating the statistics before validation contradicts it: a clear error."""
+    import pytest
+
+    from zipmvs_ros.errors import ConfigError
+    from zipmvs_ros.training.trainer import batchnorm_layers
+
+    torch.set_num_threads(1)
+    train = _items([1, 2], 2)
+
+    def run(name: str, freeze: bool) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor], Trainer]:
+        settings = TrainSettings(steps=2, batch_size=2, lr=1e-3, workers=0, checkpoint_every=10,
+                                 freeze_batchnorm=freeze)
+        trainer = Trainer(tmp_path / name, train, None, settings)
+        before = {k: v.clone() for k, v in trainer.model.state_dict().items()}
+        trainer.run(progress=False)
+        return before, trainer.model.state_dict(), trainer
+
+    before, after, trainer = run("frozen", True)
+    stats = [k for k in after if k.endswith(("running_mean", "running_var", "num_batches_tracked"))]
+    assert stats and all(torch.equal(before[k], after[k]) for k in stats)
+    convs = [k for k, _ in trainer.model.named_parameters() if k.endswith("weight")]
+    assert any(not torch.equal(before[k], after[k]) for k in convs)
+    assert all(not m.training for m in batchnorm_layers(trainer.model)) and trainer.model.training
+    before, after, _ = run("free", False)
+    assert any(not torch.equal(before[k], after[k]) for k in stats)
+    with pytest.raises(ConfigError, match="freeze_batchnorm"):
+        TrainSettings(freeze_batchnorm=True, bn_recalibration_batches=4).validate()
+
+
+def test_validate_at_start_records_the_starting_weights(tmp_path: Path) -> None:
+    """A step-0 record scores the weights the run starts from; best.pt starts as them and is
+    replaced only by a checkpoint that scores higher."""
+    torch.set_num_threads(1)
+    train, val = _items([1, 2], 2), {"val": _items([5], 2)}
+    settings = TrainSettings(steps=1, batch_size=2, lr=1e-3, workers=0, checkpoint_every=10, validate_every=1,
+                             validate_at_start=True)
+    trainer = Trainer(tmp_path / "run", train, val, settings)
+    start = {k: v.clone() for k, v in trainer.model.state_dict().items()}
+    trainer.run(progress=False)
+    records = [json.loads(line) for line in (tmp_path / "run" / "val_log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in records] == [0, 1]
+    best = json.loads((tmp_path / "run" / "best.json").read_text())
+    assert best["score"] == max(r["score"] for r in records)
+    kept = read_checkpoint(tmp_path / "run" / "best.pt")["state_dict"]
+    same_as_start = all(torch.equal(kept[k], start[k]) for k in start)
+    assert same_as_start == (best["step"] == 0)

@@ -151,6 +151,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--val-size", type=parse_size, default=None,
                    help="size of the synthetic validation scenes (default: --crop or --size)")
     p.add_argument("--validate-every", type=int, default=0, help="steps between validations (0: once per scaled epoch)")
+    p.add_argument("--validate-start", action="store_true",
+                   help="also validate the starting weights before the first step (a step-0 record to judge against)")
     p.add_argument("--no-gds", action="store_true", help="ablation: the network without GDS (use_gds=False)")
     p.add_argument("--ddr-spacing", choices=("adaptive", "fixed"), default="adaptive",
                    help="ablation: 'fixed' replaces DDR's learned spacing by a fixed uniform band")
@@ -167,6 +169,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "checkpoint's value, else 0)")
     p.add_argument("--bn-recalibrate", type=int, default=0, metavar="N",
                    help="before each validation, re-estimate BatchNorm statistics over N training batches")
+    p.add_argument("--freeze-batchnorm", action="store_true",
+                   help="train with every BatchNorm in inference mode: the starting running statistics are used "
+                        "and kept (fine-tuning; incompatible with --bn-recalibrate)")
     p.add_argument("--gds-choice-loss", action="store_true",
                    help="supervise GDS's best candidate per pixel and its direction choice (see training/loss.py)")
     p.add_argument("--slot-loss", type=float, default=0.0, metavar="W",
@@ -274,7 +279,9 @@ def _settings(args: argparse.Namespace, data: TrainingData) -> TrainSettings:
         workers=args.workers,
         checkpoint_every=args.checkpoint_every,
         validate_every=args.validate_every,
+        validate_at_start=args.validate_start,
         bn_recalibration_batches=args.bn_recalibrate,
+        freeze_batchnorm=args.freeze_batchnorm,
         ema_decay=args.ema_decay,
         loss_weights=_loss_weights(args),
         part_weights=tuple(data.weights) if isinstance(data.train, ConcatDataset) else (),

@@ -57,6 +57,13 @@ class TrainSettings:
     #: (:class:`training.weight_average.WeightEma`); validation scores it beside the raw weights and
     #: best.pt / best.json follow the average's score.
     ema_decay: float = 0.0
+    #: keep every BatchNorm in inference mode while training: it normalises with the running
+    #: statistics the run started from and leaves them unchanged (its scale and shift still train),
+    #: so the network trained is the one that runs and is validated as it is saved.
+    freeze_batchnorm: bool = False
+    #: validate once before the first step (a step-0 record: the starting weights under the run's
+    #: own validation, the reference its checkpoints are judged against; best.pt starts as them)
+    validate_at_start: bool = False
 
     def validate(self) -> None:
         if self.steps < 1 or self.batch_size < 1:
@@ -67,6 +74,9 @@ class TrainSettings:
             raise ConfigError("lr must be positive")
         if not 0.0 <= self.ema_decay < 1.0:
             raise ConfigError(f"ema_decay must be in [0, 1) (0: off), got {self.ema_decay}")
+        if self.freeze_batchnorm and self.bn_recalibration_batches > 0:
+            raise ConfigError("freeze_batchnorm keeps the starting BatchNorm statistics: "
+                              "bn_recalibration_batches must be 0 with it")
 
 
 @contextlib.contextmanager
@@ -182,12 +192,26 @@ def make_loader(dataset: Dataset, settings: TrainSettings, start_step: int, seed
     return DataLoader(dataset, batch_size=s.batch_size, shuffle=True, drop_last=True, generator=gen, **common)
 
 
+def batchnorm_layers(model: torch.nn.Module) -> list[torch.nn.modules.batchnorm._BatchNorm]:
+    """Every BatchNorm module of ``model``, in module order."""
+    return [m for m in model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
+
+
+def set_training_mode(model: torch.nn.Module, freeze_batchnorm: bool) -> None:
+    """``model.train()``; with ``freeze_batchnorm`` every BatchNorm then goes back to inference
+    mode (running statistics used, not updated)."""
+    model.train()
+    if freeze_batchnorm:
+        for norm in batchnorm_layers(model):
+            norm.eval()
+
+
 def recalibrate_batchnorm(model: ZipMVS, loader: DataLoader, batches: int, device: torch.device) -> None:
     """Replace every BatchNorm's running mean/variance by their average over the first
     ``batches`` batches of ``loader`` (forward only, training-mode statistics, no parameter
     change). With one source per batch the running averages follow whichever source came last;
     a fresh pooled estimate serves every source."""
-    norms = [m for m in model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
+    norms = batchnorm_layers(model)
     momenta = [m.momentum for m in norms]
     for m in norms:
         m.reset_running_stats()
@@ -384,11 +408,14 @@ class Trainer:
 
             bar = tqdm(total=s.steps, initial=self.step, desc="train", unit="it", dynamic_ncols=True)
         last_val: dict[str, float] = {}
+        if lead and self.val_sets and s.validate_at_start and self.step == 0:
+            with rng_preserved():
+                last_val = self.validate()
         batches = _infinite(loader)
         log_path = self.run_dir / "train_log.jsonl" if lead else Path(os.devnull)
         with open(log_path, "a", encoding="utf-8") as log:
             while self.step < s.steps:
-                self.model.train()
+                set_training_mode(self.model, s.freeze_batchnorm)
                 lr = learning_rate(self.step, s.steps, s.lr)
                 for group in self.optimizer.param_groups:
                     group["lr"] = lr
