@@ -32,3 +32,14 @@ def test_slot_cross_entropy_is_lowest_with_the_mass_at_gt_and_ignores_invalid_pi
     assert float(slot_cross_entropy(prior, hyp, gt, none)) == 0.0
     # The term is off by default and appears only with a weight.
     assert LossWeights().slot1 == 0.0 and LossWeights().slot2 == 0.0
+
+
+def test_depth_terms_are_loss_weight_fields() -> None:
+    """--loss-weights names LossWeights fields: each of DEPTH_TERMS is one, with a float default."""
+    from dataclasses import fields
+
+    from zipmvs_ros.training.loss import DEPTH_TERMS, LossWeights
+
+    defaults = {f.name: f.default for f in fields(LossWeights)}
+    assert DEPTH_TERMS and set(DEPTH_TERMS) <= set(defaults)
+    assert all(isinstance(defaults[name], float) and defaults[name] > 0 for name in DEPTH_TERMS)

@@ -59,7 +59,7 @@ from zipmvs_ros.model.config import ZipMVSConfig
 from zipmvs_ros.tools.cli_common import fail, format_size, parse_size, setup_logging
 from zipmvs_ros.tools.run_config import ParsedRun, dump_config, load_config, options_to_config, parse_with_config
 from zipmvs_ros.training.data_parallel import launch
-from zipmvs_ros.training.loss import LossWeights
+from zipmvs_ros.training.loss import DEPTH_TERMS, LossWeights
 from zipmvs_ros.training.sample_cache import CachedDataset
 from zipmvs_ros.training.trainer import Trainer, TrainSettings
 
@@ -103,10 +103,6 @@ def parse_mix(text: str) -> dict[str, float]:
 def format_mix(mix: dict[str, float]) -> str:
     """{"synthetic": 0.5, "middlebury": 0.25} -> "synthetic=0.5,middlebury=0.25" (read by :func:`parse_mix`)."""
     return ",".join(f"{name}={weight!r}" for name, weight in mix.items())
-
-
-#: The depth terms --loss-weights may reweight (the others have their own flags).
-DEPTH_TERMS = ("level3", "level2", "level1", "speculative2", "speculative1", "refined")
 
 
 def parse_loss_weights(text: str) -> dict[str, float]:

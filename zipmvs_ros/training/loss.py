@@ -36,6 +36,10 @@ class LossWeights:
     slot1: float = 0.0
 
 
+#: The :class:`LossWeights` fields that weight a relative-L1 depth term (zipmvs-train
+#: --loss-weights reweights these; the other fields have their own flags).
+DEPTH_TERMS: tuple[str, ...] = ("level3", "level2", "level1", "speculative2", "speculative1", "refined")
+
 def _gt_at(depth_gt: torch.Tensor, mask: torch.Tensor, size: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
     """Nearest-resample GT (B, H, W) and its mask to ``size``. Returns (B, 1, h, w) each."""
     gt = depth_gt.unsqueeze(1)
