@@ -53,3 +53,24 @@ def test_backproject_reprojects_to_pixel() -> None:
     uv = proj[..., :2] / proj[..., 2:]
     assert np.allclose(uv[7, 11], [11.0, 7.0])
     assert np.allclose(pts[..., 2], 2.0)
+
+
+def test_depth_agreement_is_exact_for_consistent_maps_and_sees_a_pose_error() -> None:
+    """A fronto-parallel plane seen by two cameras 0.2 m apart: the reference's depth moved into
+    the source agrees with the source's own depth to rounding; a source pose 5 cm too far along
+    z shows as a 2.5 % disagreement at 2 m; points that fall outside the source are left out."""
+    from zipmvs_ros.core.camera import depth_agreement
+
+    K = np.array([[100.0, 0, 32.0], [0, 100.0, 24.0], [0, 0, 1]])
+    depth = np.full((48, 64), 2.0)
+    depth[0, 0] = np.nan
+    ref, src = np.eye(4), np.eye(4)
+    src[0, 3] = 0.2  # 10 px of disparity at 2 m: a strip of the reference falls outside
+    rel = depth_agreement(depth, K, ref, depth, K, src)
+    assert 0 < rel.size < 48 * 64 - 1
+    assert np.abs(rel).max() < 1e-9
+    wrong = src.copy()
+    wrong[2, 3] = -0.05  # the source really stood 5 cm further back
+    rel = depth_agreement(depth, K, ref, depth, K, wrong)
+    assert np.allclose(rel, 0.05 / 2.05)
+    assert depth_agreement(depth, K, ref, np.full((48, 64), np.nan), K, src).size == 0

@@ -15,6 +15,7 @@ from zipmvs_ros.data.sevenscenes import (
     rank_sources,
     register_depth,
     split_positions,
+    view_set_gt_agreement,
 )
 from zipmvs_ros.errors import InputError
 
@@ -165,3 +166,30 @@ def test_shared_sequence_colour_intrinsics_fit_the_photographs(shared_data: Path
     ours = [_photometric_ncc(seq, r, s) for r, s in pairs]
     theirs = [_photometric_ncc(as_released, r, s) for r, s in pairs]
     assert all(a > b + 0.02 for a, b in zip(ours, theirs)), (ours, theirs)
+
+
+def test_gt_agreement_of_a_view_set(tmp_path: Path) -> None:
+    """The reference's GT against its sources' GT, looked up in the sequence by frame number: on
+    the synthetic plane every pixel seen by a source agrees; a source not in the sequence is a
+    clear error."""
+    import dataclasses
+
+    _write_sequence(tmp_path / "seq", [0.02 * i for i in range(30)])
+    seq = open_sequence(tmp_path / "seq")
+    vs = load_view_set(seq, 15, 3)
+    rel = view_set_gt_agreement(seq, vs)
+    assert rel.size > 0 and np.abs(rel).max() < 1e-3
+    stray = dataclasses.replace(vs, frames=[vs.frames[0], dataclasses.replace(vs.frames[1], name="999999")])
+    with pytest.raises(InputError, match="999999"):
+        view_set_gt_agreement(seq, stray)
+
+
+def test_precision_report_gt_agreement_ceiling(tmp_path: Path) -> None:
+    """zipmvs-precision-report's data ceiling for 7-Scenes: on the consistent synthetic plane every
+    share is 1 (the held-back references and their sources, as zipmvs-eval picks them)."""
+    from zipmvs_ros.tools.precision_report import sevenscenes_gt_agreement
+
+    _write_sequence(tmp_path / "seq", [0.01 * i for i in range(200)])
+    shares = sevenscenes_gt_agreement(tmp_path / "seq", 2)
+    assert set(shares) == {"within_1pct", "within_2pct", "within_5pct", "within_10pct"}
+    assert shares["within_1pct"] == pytest.approx(1.0)

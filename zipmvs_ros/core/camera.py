@@ -99,3 +99,38 @@ def backproject(depth_hw: np.ndarray, K: np.ndarray) -> np.ndarray:
     y = (v - K[1, 2]) / K[1, 1]
     d = depth_hw.astype(np.float64)
     return np.stack([x * d, y * d, d], axis=-1)
+
+
+def depth_agreement(ref_depth: np.ndarray, ref_K: np.ndarray, world_T_ref: np.ndarray,
+                    src_depth: np.ndarray, src_K: np.ndarray, world_T_src: np.ndarray) -> np.ndarray:
+    """How well two depth maps of one scene agree: every reference pixel with a depth is lifted,
+    moved into the source camera and projected; where it lands inside the source (nearest pixel)
+    on a valid source depth, the relative difference |z_src - z| / z between that depth and the
+    point's own z in the source is returned. Occluded points count as disagreeing, so on a
+    perfect pair the share that agrees is the share the source sees.
+
+    Args:
+        ref_depth, src_depth: (H, W) / (H', W') z-depth, NaN or <= 0 where unknown.
+        ref_K, src_K: (3, 3) intrinsics at each map's resolution.
+        world_T_ref, world_T_src: (4, 4) camera -> world.
+
+    Returns:
+        (n,) float64 relative differences, one per reference pixel that lands on a valid
+        source depth.
+    """
+    pts = backproject(ref_depth, ref_K).reshape(-1, 3)
+    pts = pts[np.isfinite(pts[:, 2]) & (pts[:, 2] > 0)]
+    src_T_ref = invert_pose(world_T_src) @ np.asarray(world_T_ref, dtype=np.float64)
+    cam = pts @ src_T_ref[:3, :3].T + src_T_ref[:3, 3]
+    z = cam[:, 2]
+    front = z > 1e-9
+    cam, z = cam[front], z[front]
+    uv = cam @ np.asarray(src_K, dtype=np.float64).T
+    u = np.rint(uv[:, 0] / z).astype(np.int64)
+    v = np.rint(uv[:, 1] / z).astype(np.int64)
+    h, w = src_depth.shape
+    inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    seen = src_depth[v[inside], u[inside]].astype(np.float64)
+    z = z[inside]
+    valid = np.isfinite(seen) & (seen > 0)
+    return np.abs(seen[valid] - z[valid]) / z[valid]

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from zipmvs_ros.core.camera import depth_agreement
 from zipmvs_ros.core.frame import Frame
 from zipmvs_ros.data.mvsnet_format import read_image
 from zipmvs_ros.data.view_set import ViewSet
@@ -275,3 +276,25 @@ def stream_frames(seq: SevenScenesSequence, positions: list[int], hz: float, sta
         frame.frame_id = frame_id
         out.append(frame)
     return out
+
+
+def view_set_gt_agreement(seq: SevenScenesSequence, view_set: ViewSet) -> np.ndarray:
+    """The reference's GT depth against each source's own GT (:func:`core.camera.depth_agreement`,
+    sources looked up in ``seq`` by frame number): how consistent depth and poses are across
+    the views the network is given, a ceiling that no network output can pass.
+
+    Returns:
+        (n,) relative differences over all sources, concatenated.
+    """
+    ref = view_set.frames[0]
+    if ref.depth_gt is None:
+        raise InputError(f"{view_set.key}: the reference has no GT depth")
+    index = {number: i for i, number in enumerate(seq.numbers)}
+    parts = []
+    for src in view_set.frames[1:]:
+        number = int(src.name)
+        if number not in index:
+            raise InputError(f"{view_set.key}: source {src.name} is not a frame of {seq.root}")
+        parts.append(depth_agreement(ref.depth_gt, ref.K, ref.world_T_cam, seq.depth(index[number]), src.K,
+                                     src.world_T_cam))
+    return np.concatenate(parts) if parts else np.zeros(0)

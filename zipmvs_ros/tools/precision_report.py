@@ -20,12 +20,16 @@ import logging
 from pathlib import Path
 
 
+import numpy as np
+
+from zipmvs_ros.data.sevenscenes import open_sequence, view_set_gt_agreement
 from zipmvs_ros.errors import ZipMVSError
 from zipmvs_ros.model.checkpoint import load_model
 from zipmvs_ros.tools.analysis_samples import add_sample_arguments, grouped_samples, prepare
 from zipmvs_ros.tools.cli_common import fail, setup_logging
+from zipmvs_ros.tools.evaluate import sevenscenes_cases
 from zipmvs_ros.tools.train import DEFAULT_MIDDLEBURY_VAL
-from zipmvs_ros.training.precision_budget import precision_budget
+from zipmvs_ros.training.precision_budget import THRESHOLDS, precision_budget
 
 LOG = logging.getLogger("zipmvs.precision_report")
 
@@ -81,6 +85,15 @@ def format_report(report: dict[str, dict[str, object]]) -> str:
     return "\n".join(lines)
 
 
+def sevenscenes_gt_agreement(root: Path, frames: int) -> dict[str, float]:
+    """Share of the 7-Scenes references' GT pixels that agree with their sources' own GT within
+    1 / 2 / 5 / 10 % (:func:`data.sevenscenes.view_set_gt_agreement`, the view sets the budget
+    and zipmvs-eval use): the data's own ceiling."""
+    seq = open_sequence(root)
+    rel = np.concatenate([view_set_gt_agreement(seq, vs) for vs in sevenscenes_cases(root, frames, 5)])
+    return {f"within_{round(100 * t)}pct": float((rel < t).mean()) for t in THRESHOLDS}
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     setup_logging(args.verbose)
@@ -89,6 +102,10 @@ def main(argv: list[str] | None = None) -> int:
         return fail(refusal)
     try:
         report = precision_budget(load_model(args.weights), grouped_samples(args))
+        if args.sevenscenes is not None:
+            ceiling = report["sevenscenes"]["ceiling"]
+            ceiling["gt_agreement_across_views"] = sevenscenes_gt_agreement(args.sevenscenes,  # type: ignore[index]
+                                                                            args.sevenscenes_frames)
     except ZipMVSError as exc:
         return fail(str(exc))
     if args.json is not None:
