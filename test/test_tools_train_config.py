@@ -30,7 +30,8 @@ CROP192 = [
 #: Options the run above leaves at their defaults, set to something else.
 OTHERS = ["--no-gds", "--no-synthetic", "--no-augment", "--ddr-spacing", "fixed", "--mvsnet", "a/b", "--mvsnet", "c",
           "--export", "out/w.pt", "--export-best", "out/best.pt", "--family", "space", "-v",
-          "--loss-weights", "refined=4,level3=0.25"]
+          "--loss-weights", "refined=4,level3=0.25", "--train-only", "regularizers.1,refine", "--freeze-batchnorm",
+          "--validate-start"]
 
 
 def _options(ns: argparse.Namespace) -> dict:

@@ -235,3 +235,25 @@ def test_validate_at_start_records_the_starting_weights(tmp_path: Path) -> None:
     kept = read_checkpoint(tmp_path / "run" / "best.pt")["state_dict"]
     same_as_start = all(torch.equal(kept[k], start[k]) for k in start)
     assert same_as_start == (best["step"] == 0)
+
+
+def test_train_only_trains_the_named_modules_and_keeps_the_rest(tmp_path: Path) -> None:
+    """train_only: the named modules' parameters move, every other parameter keeps its start
+    value; a name that matches no parameter is a clear error (prefixes match whole names)."""
+    import pytest
+
+    from zipmvs_ros.errors import ConfigError
+
+    torch.set_num_threads(1)
+    settings = TrainSettings(steps=2, batch_size=2, lr=1e-3, workers=0, checkpoint_every=10,
+                             train_only=("regularizers.1", "refine"))
+    trainer = Trainer(tmp_path / "run", _items([1, 2], 2), None, settings)
+    before = {k: v.clone() for k, v in trainer.model.named_parameters()}
+    trainer.run(progress=False)
+    moved = {k for k, v in trainer.model.named_parameters() if not torch.equal(before[k], v)}
+    assert moved and all(k.startswith(("regularizers.1.", "refine.")) for k in moved)
+    assert any(k.startswith("regularizers.1.") for k in moved) and any(k.startswith("refine.") for k in moved)
+    with pytest.raises(ConfigError, match="regularizers.9"):
+        Trainer(tmp_path / "bad", _items([1, 2], 2), None, TrainSettings(steps=1, train_only=("regularizers.9",)))
+    with pytest.raises(ConfigError, match="regularizers.1x"):  # not a prefix of "regularizers.1.…"
+        Trainer(tmp_path / "bad2", _items([1, 2], 2), None, TrainSettings(steps=1, train_only=("regularizers.1x",)))

@@ -105,13 +105,24 @@ def format_mix(mix: dict[str, float]) -> str:
     return ",".join(f"{name}={weight!r}" for name, weight in mix.items())
 
 
+def parse_prefixes(text: str) -> tuple[str, ...]:
+    """"regularizers.1, refine" -> ("regularizers.1", "refine"); "" -> ()."""
+    return tuple(part.strip() for part in text.split(",") if part.strip())
+
+
+def format_prefixes(prefixes: tuple[str, ...]) -> str:
+    """("regularizers.1", "refine") -> "regularizers.1,refine" (read by :func:`parse_prefixes`)."""
+    return ",".join(prefixes)
+
+
 def parse_loss_weights(text: str) -> dict[str, float]:
     """"refined=4,level3=0.25" -> {"refined": 4.0, "level3": 0.25} (terms of :data:`DEPTH_TERMS`)."""
     return _parse_named_weights(text, DEPTH_TERMS, "--loss-weights", "loss term")
 
 
 #: How parsed values of this parser's own types are written into a config file.
-FORMATTERS = {parse_size: format_size, parse_mix: format_mix, parse_loss_weights: format_mix}
+FORMATTERS = {parse_size: format_size, parse_mix: format_mix, parse_loss_weights: format_mix,
+              parse_prefixes: format_prefixes}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -165,6 +176,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "checkpoint's value, else 0)")
     p.add_argument("--bn-recalibrate", type=int, default=0, metavar="N",
                    help="before each validation, re-estimate BatchNorm statistics over N training batches")
+    p.add_argument("--train-only", type=parse_prefixes, default=(), metavar="MODULE,...",
+                   help="train only the parameters under these module names, e.g. regularizers.1,refine (the rest "
+                        "keep the start's values; default: everything)")
     p.add_argument("--freeze-batchnorm", action="store_true",
                    help="train with every BatchNorm in inference mode: the starting running statistics are used "
                         "and kept (fine-tuning; incompatible with --bn-recalibrate)")
@@ -278,6 +292,7 @@ def _settings(args: argparse.Namespace, data: TrainingData) -> TrainSettings:
         validate_at_start=args.validate_start,
         bn_recalibration_batches=args.bn_recalibrate,
         freeze_batchnorm=args.freeze_batchnorm,
+        train_only=tuple(args.train_only),
         ema_decay=args.ema_decay,
         loss_weights=_loss_weights(args),
         part_weights=tuple(data.weights) if isinstance(data.train, ConcatDataset) else (),

@@ -64,6 +64,9 @@ class TrainSettings:
     #: validate once before the first step (a step-0 record: the starting weights under the run's
     #: own validation, the reference its checkpoints are judged against; best.pt starts as them)
     validate_at_start: bool = False
+    #: train only the parameters under these module names (dotted prefixes such as
+    #: "regularizers.1" or "refine"); the rest keep the start's values. Empty: train everything.
+    train_only: tuple[str, ...] = ()
 
     def validate(self) -> None:
         if self.steps < 1 or self.batch_size < 1:
@@ -192,6 +195,33 @@ def make_loader(dataset: Dataset, settings: TrainSettings, start_step: int, seed
     return DataLoader(dataset, batch_size=s.batch_size, shuffle=True, drop_last=True, generator=gen, **common)
 
 
+def select_trainable(model: torch.nn.Module, prefixes: tuple[str, ...]) -> list[torch.nn.Parameter]:
+    """The parameters to train: those under the module names ``prefixes`` (all when empty); the
+    others get ``requires_grad = False``.
+
+    Raises:
+        ConfigError: a prefix that names no parameter.
+    """
+    if not prefixes:
+        return list(model.parameters())
+    named = dict(model.named_parameters())
+
+    def under(name: str, prefix: str) -> bool:
+        return name == prefix or name.startswith(prefix + ".")
+
+    unknown = [p for p in prefixes if not any(under(n, p) for n in named)]
+    if unknown:
+        modules = sorted({n.rsplit(".", 2)[0] for n in named})
+        raise ConfigError(f"train_only names no parameters: {', '.join(unknown)} (modules: {', '.join(modules[:12])}, ...)")
+    chosen = []
+    for name, param in named.items():
+        keep = any(under(name, p) for p in prefixes)
+        param.requires_grad_(keep)
+        if keep:
+            chosen.append(param)
+    return chosen
+
+
 def batchnorm_layers(model: torch.nn.Module) -> list[torch.nn.modules.batchnorm._BatchNorm]:
     """Every BatchNorm module of ``model``, in module order."""
     return [m for m in model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
@@ -279,7 +309,8 @@ class Trainer:
             torch.set_num_threads(settings.threads)
         seed_everything(settings.seed)
         self.model = ZipMVS(model_config or ZipMVSConfig()).to(self.device)
-        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=settings.lr)
+        trained = select_trainable(self.model, settings.train_only)
+        self.optimizer = torch.optim.Adam(trained, lr=settings.lr)
         self.step = 0
         resumed_ema: dict[str, torch.Tensor] | None = None
         ckpt = self.run_dir / "checkpoint.pt"
