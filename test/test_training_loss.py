@@ -43,3 +43,21 @@ def test_depth_terms_are_loss_weight_fields() -> None:
     defaults = {f.name: f.default for f in fields(LossWeights)}
     assert DEPTH_TERMS and set(DEPTH_TERMS) <= set(defaults)
     assert all(isinstance(defaults[name], float) and defaults[name] > 0 for name in DEPTH_TERMS)
+
+
+def test_truncated_relative_l1_drops_gross_errors_from_the_gradient() -> None:
+    """With a band, pixels at or beyond it add nothing (value or gradient) but still count in the
+    mean; without one it is the plain mean relative error."""
+    import torch
+
+    from zipmvs_ros.training.loss import relative_l1
+
+    gt = torch.full((1, 1, 2), 2.0)
+    mask = torch.ones(1, 1, 2, dtype=torch.bool)
+    pred = torch.tensor([[[[2.02, 3.0]]]], requires_grad=True)  # 1 % and 50 % off
+    plain = relative_l1(pred, gt, mask)
+    assert float(plain.detach()) == pytest.approx((0.01 + 0.5) / 2)
+    banded = relative_l1(pred, gt, mask, band=0.1)
+    assert float(banded.detach()) == pytest.approx(0.01 / 2)
+    banded.backward()
+    assert pred.grad[0, 0, 0, 0] > 0 and pred.grad[0, 0, 0, 1] == 0

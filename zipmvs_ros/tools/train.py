@@ -190,6 +190,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--loss-weights", type=parse_loss_weights, default={}, metavar="TERM=W,...",
                    help=f"weights of the depth terms ({', '.join(DEPTH_TERMS)}; unnamed ones keep "
                         "training/loss.py's defaults: level3 0.5, refined 2, speculative 0.5, the others 1)")
+    p.add_argument("--fine-inlier-band", type=float, default=0.0, metavar="B",
+                   help="level-1 and refined loss terms: leave out pixels with relative error >= B (a truncated L1; "
+                        "training/loss.py LossWeights.fine_inlier_band; 0: off)")
     p.add_argument("--ema-decay", type=float, default=0.0, metavar="D",
                    help="keep an exponential moving average of the weights (decay D per step, e.g. 0.99); "
                         "validation scores it beside the raw weights and best.pt is the average (0: off)")
@@ -304,7 +307,10 @@ def _loss_weights(args: argparse.Namespace) -> LossWeights:
     if args.slot_loss < 0 or not math.isfinite(args.slot_loss):
         raise ConfigError(f"--slot-loss must be a finite weight >= 0, got {args.slot_loss}")
     gds = {"speculative_best": 0.5, "speculative_choice": 0.1} if args.gds_choice_loss else {}
-    return LossWeights(**gds, slot2=args.slot_loss, slot1=args.slot_loss, **args.loss_weights)
+    if not 0.0 <= args.fine_inlier_band < math.inf:
+        raise ConfigError(f"--fine-inlier-band must be a finite share >= 0 (0: off), got {args.fine_inlier_band}")
+    return LossWeights(**gds, slot2=args.slot_loss, slot1=args.slot_loss, fine_inlier_band=args.fine_inlier_band,
+                       **args.loss_weights)
 
 
 def _metadata(args: argparse.Namespace, data: TrainingData) -> dict:

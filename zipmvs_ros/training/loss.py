@@ -34,6 +34,11 @@ class LossWeights:
     #: default; zipmvs-train --slot-loss W sets both).
     slot2: float = 0.0
     slot1: float = 0.0
+    #: > 0: the level-1 and refined depth terms leave out pixels whose relative error is at least
+    #: this (a truncated L1: their gradient is 0, they still count in the mean's denominator), so
+    #: the precision stages learn from the pixels they can make precise rather than from gross
+    #: errors the coarse levels made (0: off, the paper's loss).
+    fine_inlier_band: float = 0.0
 
 
 #: The :class:`LossWeights` fields that weight a relative-L1 depth term (zipmvs-train
@@ -50,13 +55,17 @@ def _gt_at(depth_gt: torch.Tensor, mask: torch.Tensor, size: tuple[int, int]) ->
     return gt, m > 0.5
 
 
-def relative_l1(pred: torch.Tensor, depth_gt: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """Mean |pred - gt| / gt over valid pixels. pred (B, 1, h, w); depth_gt, mask (B, H, W)."""
+def relative_l1(pred: torch.Tensor, depth_gt: torch.Tensor, mask: torch.Tensor, band: float = 0.0) -> torch.Tensor:
+    """Mean |pred - gt| / gt over valid pixels; with ``band`` > 0 the pixels whose relative
+    error is at least ``band`` contribute 0 (still counted in the mean). pred (B, 1, h, w);
+    depth_gt, mask (B, H, W)."""
     gt, m = _gt_at(depth_gt, mask, tuple(pred.shape[2:]))
     if not bool(m.any()):
         return pred.sum() * 0.0
-    err = (pred - gt).abs() / gt.clamp_min(1e-6)
-    return err[m].mean()
+    err = ((pred - gt).abs() / gt.clamp_min(1e-6))[m]
+    if band > 0:
+        err = torch.where(err.detach() < band, err, torch.zeros_like(err))
+    return err.mean()
 
 
 def speculation_terms(
@@ -146,8 +155,8 @@ def zipmvs_loss(
     terms: dict[str, tuple[float, torch.Tensor]] = {
         "level3": (w.level3, relative_l1(output.levels[3].depth, depth_gt, mask)),
         "level2": (w.level2, relative_l1(output.levels[2].depth, depth_gt, mask)),
-        "level1": (w.level1, relative_l1(output.levels[1].depth, depth_gt, mask)),
-        "refined": (w.refined, relative_l1(output.depth, depth_gt, mask)),
+        "level1": (w.level1, relative_l1(output.levels[1].depth, depth_gt, mask, w.fine_inlier_band)),
+        "refined": (w.refined, relative_l1(output.depth, depth_gt, mask, w.fine_inlier_band)),
     }
     for level, weight in ((2, w.speculative2), (1, w.speculative1)):
         lvl = output.levels[level]
