@@ -1,7 +1,7 @@
 # Session 13: ab800_lowlr_ema_px130_fbn_s22 (rate 3e-5, EMA 0.995, --interval-cap-px 130, --freeze-batchnorm, seed 22) with a
 # 7-Scenes-heavy mix (synthetic 0.25 / Middlebury 0.25 / 7-Scenes 0.5) and --validate-start. Stopped at step 600 of 800
 # after the step-400 validation (below its control on all three sets, both seeds); checkpoints not kept.
-# Results: docs/precision.md. 2026-12-22 10:15-10:33 on the 2-core AMD EPYC VM, 1 thread, niced.
+# Results: docs/precision.md. 2026-12-22 10:15-10:24 on the 2-core AMD EPYC VM, 1 thread, niced.
 # Run from the repository root as: OMP_WAIT_POLICY=PASSIVE nice -n 10 zipmvs-train --config docs/training/ab800_fbn_px130_7smix_s22/config.yaml
 run-dir: runs/ab800_fbn_px130_7smix_s22
 steps: 800

@@ -1,6 +1,6 @@
 # Session 13: ab800_lowlr_ema_px130_fbn_s21 (rate 3e-5, EMA 0.995, 800 steps, --interval-cap-px 130, --freeze-batchnorm, seed 21)
 # training only the level-1 regulariser and the refinement (--train-only regularizers.1,refine). Same data order as its control.
-# Results: docs/precision.md. 2026-12-22 10:26-10:35 on the 2-core AMD EPYC VM, 1 thread, niced, two runs side by side.
+# Results: docs/precision.md. 2026-12-22 10:26-10:31 on the 2-core AMD EPYC VM, 1 thread, niced, two runs side by side.
 # Run from the repository root as: OMP_WAIT_POLICY=PASSIVE nice -n 10 zipmvs-train --config docs/training/ab800_fbn_px130_head_s21/config.yaml
 # (init: the shipped weights of commit d461594, fetched by init-weights). Finished record: no checkpoint kept.
 run-dir: runs/ab800_fbn_px130_head_s21
