@@ -193,7 +193,7 @@ def test_frozen_batchnorm_keeps_the_running_statistics_and_trains_the_rest(tmp_p
     import pytest
 
     from zipmvs_ros.errors import ConfigError
-    from zipmvs_ros.training.trainer import batchnorm_layers
+    from zipmvs_ros.model.layers import batchnorm_layers
 
     torch.set_num_threads(1)
     train = _items([1, 2], 2)

@@ -10,6 +10,11 @@ from torch.nn import functional as F
 from zipmvs_ros.model import onednn_fused
 
 
+def batchnorm_layers(model: nn.Module) -> list[nn.modules.batchnorm._BatchNorm]:
+    """Every BatchNorm module of ``model``, in module order."""
+    return [m for m in model.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
+
+
 class ConvBnReLU(nn.Sequential):
     """2D conv (no bias) -> BatchNorm -> ReLU. Input (B, C_in, H, W) -> (B, C_out, H', W')."""
 

@@ -29,7 +29,7 @@ from zipmvs_ros.tools.analysis_samples import add_sample_arguments, grouped_samp
 from zipmvs_ros.tools.cli_common import fail, setup_logging
 from zipmvs_ros.tools.evaluate import sevenscenes_cases
 from zipmvs_ros.tools.train import DEFAULT_MIDDLEBURY_VAL
-from zipmvs_ros.training.precision_budget import THRESHOLDS, precision_budget
+from zipmvs_ros.training.precision_budget import precision_budget, within_shares
 
 LOG = logging.getLogger("zipmvs.precision_report")
 
@@ -90,8 +90,7 @@ def sevenscenes_gt_agreement(root: Path, frames: int) -> dict[str, float]:
     1 / 2 / 5 / 10 % (:func:`data.sevenscenes.view_set_gt_agreement`, the view sets the budget
     and zipmvs-eval use): the data's own ceiling."""
     seq = open_sequence(root)
-    rel = np.concatenate([view_set_gt_agreement(seq, vs) for vs in sevenscenes_cases(root, frames, 5)])
-    return {f"within_{round(100 * t)}pct": float((rel < t).mean()) for t in THRESHOLDS}
+    return within_shares(np.concatenate([view_set_gt_agreement(seq, vs) for vs in sevenscenes_cases(root, frames, 5)]))
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -42,6 +42,7 @@ from torch.nn import functional as F
 
 from zipmvs_ros.errors import ConfigError
 from zipmvs_ros.model.hypotheses import clamp_inverse_to_range
+from zipmvs_ros.model.layers import batchnorm_layers
 from zipmvs_ros.model.zipmvs import ZipMVS, ZipMVSOutput
 from zipmvs_ros.training.speculator_report import speculation_replaced_by_input
 
@@ -125,7 +126,7 @@ def interval_scaled(model: ZipMVS, level: int, factor: float) -> Iterator[None]:
 def batchnorm_per_image(model: ZipMVS) -> Iterator[None]:
     """Within the block every BatchNorm normalises with the statistics of the tensor it sees
     (the running statistics untouched) and the fused CPU kernels (which fold BatchNorm) are off."""
-    norms = [m for m in model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
+    norms = batchnorm_layers(model)
     saved = [(m.training, m.track_running_stats) for m in norms]
     kernels = model.use_cpu_kernels
     model.use_cpu_kernels = False
@@ -151,7 +152,8 @@ def _rel(depth: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor) -> np.ndarr
     return _np(((depth - gt).abs() / gt.clamp_min(1e-9))[valid])
 
 
-def _shares(rel: np.ndarray, thresholds: Iterable[float] = THRESHOLDS) -> dict[str, float]:
+def within_shares(rel: np.ndarray, thresholds: Iterable[float] = THRESHOLDS) -> dict[str, float]:
+    """{"within_1pct": share of ``rel`` below 0.01, ...} for each threshold (NaN when empty)."""
     return {f"within_{round(100 * t)}pct": float((rel < t).mean()) if rel.size else float("nan") for t in thresholds}
 
 
@@ -255,21 +257,23 @@ def _sample_stats(model: ZipMVS, batch: dict[str, torch.Tensor], pool: _Pool) ->
 
 def _group_report(pool: _Pool, hypotheses: int) -> dict[str, object]:
     report: dict[str, object] = {"pixels": int(pool.get("stage/refined").size)}
-    report["stages"] = {s: _shares(pool.get(f"stage/{s}")) for s in STAGES}
+    report["stages"] = {s: within_shares(pool.get(f"stage/{s}")) for s in STAGES}
     report["oracle"] = {
-        f"level{lvl}": {**{f"best_{k}": v for k, v in _shares(pool.get(f"oracle/level{lvl}/best"), THRESHOLDS[:3]).items()},
+        f"level{lvl}": {**{f"best_{k}": v
+                           for k, v in within_shares(pool.get(f"oracle/level{lvl}/best"), THRESHOLDS[:3]).items()},
                         "gt_in_span": float(pool.get(f"oracle/level{lvl}/in_span").mean())}
         for lvl in (2, 1)
     }
     report["counterfactual"] = {
-        name: {key.split("/")[-1]: _shares(pool.get(key)) for key in sorted(pool.parts) if key.startswith(f"cf/{name}/")}
+        name: {key.split("/")[-1]: within_shares(pool.get(key))
+               for key in sorted(pool.parts) if key.startswith(f"cf/{name}/")}
         for name in COUNTERFACTUALS
     }
     report["sensitivity"] = {
-        name: {stage: _shares(pool.get(f"sens/{name}/{stage}")) for stage in ("level1", "refined")}
+        name: {stage: within_shares(pool.get(f"sens/{name}/{stage}")) for stage in ("level1", "refined")}
         for name in SENSITIVITIES
     }
-    report["ceiling"] = {k: _shares(pool.get(f"ceiling/{k}"))
+    report["ceiling"] = {k: within_shares(pool.get(f"ceiling/{k}"))
                          for k in ("level1_resolution", "centre_bilinear", "centre_nearest")}
     report["interval"] = {
         "half_span_rel": _quantiles(pool.get("interval/half_span")),
@@ -281,7 +285,7 @@ def _group_report(pool: _Pool, hypotheses: int) -> dict[str, object]:
         "share_of_pixels": float(pool.get("bracketed/inside").mean()),
         "gap_rel": _quantiles(pool.get("bracketed/gap")),
         "error_rel": _quantiles(err),
-        **_shares(err, THRESHOLDS[:3]),
+        **within_shares(err, THRESHOLDS[:3]),
     }
     winner = pool.get("slots/argmax")
     if winner.size:
@@ -319,5 +323,5 @@ def precision_budget(
     return {group: _group_report(pool, model.config.hypotheses_at(1)) for group, pool in pools.items()}
 
 
-__all__ = ["precision_budget", "centre_replaced_by_gt", "interval_scaled", "batchnorm_per_image", "THRESHOLDS",
-           "STAGES", "COUNTERFACTUALS", "SENSITIVITIES"]
+__all__ = ["precision_budget", "within_shares", "centre_replaced_by_gt", "interval_scaled", "batchnorm_per_image",
+           "THRESHOLDS", "STAGES", "COUNTERFACTUALS", "SENSITIVITIES"]

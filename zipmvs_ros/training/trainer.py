@@ -21,6 +21,7 @@ from zipmvs_ros.errors import CheckpointError, ConfigError
 from zipmvs_ros.data.training_set import MixedBatchSampler
 from zipmvs_ros.model.checkpoint import read_checkpoint, save_checkpoint, widen_input_channels
 from zipmvs_ros.model.config import ZipMVSConfig
+from zipmvs_ros.model.layers import batchnorm_layers
 from zipmvs_ros.model.zipmvs import ZipMVS
 from zipmvs_ros.training import data_parallel
 from zipmvs_ros.training.loss import LossWeights, zipmvs_loss
@@ -220,11 +221,6 @@ def select_trainable(model: torch.nn.Module, prefixes: tuple[str, ...]) -> list[
         if keep:
             chosen.append(param)
     return chosen
-
-
-def batchnorm_layers(model: torch.nn.Module) -> list[torch.nn.modules.batchnorm._BatchNorm]:
-    """Every BatchNorm module of ``model``, in module order."""
-    return [m for m in model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
 
 
 def set_training_mode(model: torch.nn.Module, freeze_batchnorm: bool) -> None:
