@@ -64,6 +64,7 @@ setup(
             "zipmvs-gds-report = zipmvs_ros.tools.gds_report:main",
             "zipmvs-precision-report = zipmvs_ros.tools.precision_report:main",
             "zipmvs-interpolate = zipmvs_ros.tools.interpolate:main",
+            "zipmvs-centre-features = zipmvs_ros.tools.centre_features:main",
             "zipmvs-make-bag = zipmvs_ros.tools.make_bag:main",
             "zipmvs-replay = zipmvs_ros.tools.replay:main",
             "zipmvs-reconstruct = zipmvs_ros.tools.reconstruct:main",

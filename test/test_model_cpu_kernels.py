@@ -485,3 +485,20 @@ def test_network_with_an_interval_cap_gives_the_eager_depth_on_the_kernels(kerne
     fused = predict(capped, *_inputs())
     torch.testing.assert_close(fused.depth, eager.depth, rtol=1e-4, atol=1e-5)
     torch.testing.assert_close(fused.confidence, eager.confidence, rtol=1e-4, atol=1e-4)
+
+
+def test_network_with_a_coarse_feature_bias_gives_the_eager_depth_on_the_kernels(kernels: ck.CpuKernels) -> None:
+    """``coarse_feature_bias`` (a bias on the pyramid's 1/8 output conv) is honoured on both paths:
+    the bias changes the result, and the fused path gives the eager one."""
+    torch.manual_seed(0)
+    plain = fold_batchnorm(ZipMVS(ZipMVSConfig()).eval())
+    biased = fold_batchnorm(ZipMVS(ZipMVSConfig(coarse_feature_bias=True)).eval())
+    state = plain.state_dict()
+    state["fpn.out3.bias"] = torch.linspace(-0.5, 0.5, biased.fpn.out3.out_channels)
+    biased.load_state_dict(state)
+    eager = predict(biased, *_inputs())
+    assert not torch.allclose(eager.depth, predict(plain, *_inputs()).depth)
+    biased.use_cpu_kernels = True
+    fused = predict(biased, *_inputs())
+    torch.testing.assert_close(fused.depth, eager.depth, rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(fused.confidence, eager.confidence, rtol=1e-4, atol=1e-4)

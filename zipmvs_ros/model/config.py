@@ -22,6 +22,11 @@ class ZipMVSConfig:
 
     # Feature pyramid channels at levels 1, 2, 3 (1/2, 1/4, 1/8 resolution).
     feature_channels: tuple[int, int, int] = (16, 32, 64)
+    # The pyramid's 1x1 output conv at 1/8 carries a bias. PatchmatchNet's has none, so the
+    # level-3 features keep whatever channel mean the ReLU'd deepest map gives them, and in the
+    # group-wise correlation that mean buries the aligned term (docs/precision.md, session 14:
+    # `zipmvs-centre-features --level 3` sets the bias to minus the mean). False: PatchmatchNet's.
+    coarse_feature_bias: bool = False
     # Level 3: hypotheses uniform in inverse depth over [d_min, d_max].
     coarse_hypotheses: int = 48
     # Levels 2 and 1: DDR hypotheses n per pixel (Central-Densely spaced); GDS adds one more.

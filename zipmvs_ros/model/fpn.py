@@ -14,17 +14,18 @@ class FeaturePyramid(nn.Module):
 
     Bottom-up: two CBR(3->8) at full resolution, then per scale a 5x5 stride-2 CBR followed by two
     3x3 CBRs (16, 32, 64 channels). Top-down: 1x1 lateral convs into the 64-channel deepest map,
-    bilinear x2 upsampling, 1x1 output convs without BN/ReLU.
+    bilinear x2 upsampling, 1x1 output convs without BN/ReLU (and without bias, unless
+    ``coarse_bias`` gives the 1/8 one a bias: ``ZipMVSConfig.coarse_feature_bias``).
     """
 
-    def __init__(self, channels: tuple[int, int, int] = (16, 32, 64)) -> None:
+    def __init__(self, channels: tuple[int, int, int] = (16, 32, 64), coarse_bias: bool = False) -> None:
         super().__init__()
         c1, c2, c3 = channels
         self.stem = nn.Sequential(ConvBnReLU(3, 8), ConvBnReLU(8, 8))
         self.down1 = nn.Sequential(ConvBnReLU(8, c1, 5, 2), ConvBnReLU(c1, c1), ConvBnReLU(c1, c1))
         self.down2 = nn.Sequential(ConvBnReLU(c1, c2, 5, 2), ConvBnReLU(c2, c2), ConvBnReLU(c2, c2))
         self.down3 = nn.Sequential(ConvBnReLU(c2, c3, 5, 2), ConvBnReLU(c3, c3), ConvBnReLU(c3, c3))
-        self.out3 = nn.Conv2d(c3, c3, 1, bias=False)
+        self.out3 = nn.Conv2d(c3, c3, 1, bias=coarse_bias)
         self.lateral2 = nn.Conv2d(c2, c3, 1, bias=True)
         self.lateral1 = nn.Conv2d(c1, c3, 1, bias=True)
         self.out2 = nn.Conv2d(c3, c2, 1, bias=False)

@@ -1,7 +1,8 @@
 """Small building blocks shared by the network modules."""
 from __future__ import annotations
 
-from typing import Callable
+from contextlib import contextmanager
+from typing import Callable, Iterator
 
 import torch
 from torch import nn
@@ -13,6 +14,22 @@ from zipmvs_ros.model import onednn_fused
 def batchnorm_layers(model: nn.Module) -> list[nn.modules.batchnorm._BatchNorm]:
     """Every BatchNorm module of ``model``, in module order."""
     return [m for m in model.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
+
+
+@contextmanager
+def reestimated_statistics(norms: list[nn.modules.batchnorm._BatchNorm]) -> Iterator[None]:
+    """Within the block, ``norms`` forget their running statistics and average (cumulatively,
+    momentum None) those of every training-mode forward that passes through them; their momenta
+    are restored on exit. Putting the layers in training mode is the caller's choice."""
+    momenta = [n.momentum for n in norms]
+    for n in norms:
+        n.reset_running_stats()
+        n.momentum = None
+    try:
+        yield
+    finally:
+        for n, momentum in zip(norms, momenta):
+            n.momentum = momentum
 
 
 class ConvBnReLU(nn.Sequential):

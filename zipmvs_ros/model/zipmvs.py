@@ -113,7 +113,7 @@ class ZipMVS(nn.Module):
         super().__init__()
         self.config = config or ZipMVSConfig()
         cfg = self.config
-        self.fpn = FeaturePyramid(cfg.feature_channels)
+        self.fpn = FeaturePyramid(cfg.feature_channels, coarse_bias=cfg.coarse_feature_bias)
         self.view_weights = ViewWeightNet(cfg.groups[2], cfg.view_weight_channels)
         reg_in = {lvl: (1 if cfg.group_reduction == "mean" else cfg.groups[lvl - 1]) for lvl in (1, 2, 3)}
         if cfg.hypothesis_offsets:

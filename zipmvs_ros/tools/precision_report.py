@@ -5,7 +5,8 @@ the three held back from training), 7-Scenes references from the held-back block
 synthetic validation scenes, prints one table per data group (each stage's share within
 1 / 2 / 5 / 10 %, the counterfactuals with a GT centre, the sensitivities to the DDR interval
 width and to BatchNorm statistics, the oracle hypothesis, the level-1 interval and the slot
-probabilities with symmetric hypotheses) and writes the whole report as JSON with ``--json``. What each entry means is in the module docstring of
+probabilities with symmetric hypotheses, and each level's matching cost swept around GT:
+:func:`training.cost_profile.cost_profile`) and writes the whole report as JSON with ``--json``. What each entry means is in the module docstring of
 ``zipmvs_ros/training/precision_budget.py`` and in docs/precision.md.
 
 Example:
@@ -29,6 +30,7 @@ from zipmvs_ros.tools.analysis_samples import add_sample_arguments, grouped_samp
 from zipmvs_ros.tools.cli_common import fail, setup_logging
 from zipmvs_ros.tools.evaluate import sevenscenes_cases
 from zipmvs_ros.tools.train import DEFAULT_MIDDLEBURY_VAL
+from zipmvs_ros.training.cost_profile import cost_profile
 from zipmvs_ros.training.precision_budget import precision_budget, within_shares
 
 LOG = logging.getLogger("zipmvs.precision_report")
@@ -76,6 +78,11 @@ def format_report(report: dict[str, dict[str, object]]) -> str:
         bracketed = entry["bracketed"]
         lines.append(f"- GT between two level-1 hypotheses on {100 * bracketed['share_of_pixels']:.1f} %: gap (median) "
                      f"{100 * bracketed['gap_rel']['q50']:.2f} %, regressed within 2 % on {100 * bracketed['within_2pct']:.1f} %")
+        for level, prof in entry.get("cost_profile", {}).items():  # type: ignore[attr-defined]
+            lines.append(f"- {level} cost swept around GT (step {100 * prof['step']:.0f} %): argmax at GT on "
+                         f"{100 * prof['argmax_at_gt']:.1f} % (chance {100 * prof['chance_at_gt']:.1f} %), within one step "
+                         f"{100 * prof['argmax_within_one']:.1f} %, peak contrast {prof['peak_contrast']:+.2f}, "
+                         f"feature mean/std {prof['feature_mean_ratio']:.2f}")
         if "slots" in entry:
             slots = entry["slots"]
             lines.append("- hypotheses symmetric about GT (slot 2 = GT): most probable slot "
@@ -100,7 +107,11 @@ def main(argv: list[str] | None = None) -> int:
     if refusal is not None:
         return fail(refusal)
     try:
-        report = precision_budget(load_model(args.weights), grouped_samples(args))
+        model = load_model(args.weights)
+        samples = list(grouped_samples(args))
+        report = precision_budget(model, samples)
+        for group, profile in cost_profile(model, samples).items():
+            report[group]["cost_profile"] = profile
         if args.sevenscenes is not None:
             ceiling = report["sevenscenes"]["ceiling"]
             ceiling["gt_agreement_across_views"] = sevenscenes_gt_agreement(args.sevenscenes,  # type: ignore[index]

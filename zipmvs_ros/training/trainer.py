@@ -21,7 +21,7 @@ from zipmvs_ros.errors import CheckpointError, ConfigError
 from zipmvs_ros.data.training_set import MixedBatchSampler
 from zipmvs_ros.model.checkpoint import read_checkpoint, save_checkpoint, widen_input_channels
 from zipmvs_ros.model.config import ZipMVSConfig
-from zipmvs_ros.model.layers import batchnorm_layers
+from zipmvs_ros.model.layers import batchnorm_layers, reestimated_statistics
 from zipmvs_ros.model.zipmvs import ZipMVS
 from zipmvs_ros.training import data_parallel
 from zipmvs_ros.training.loss import LossWeights, zipmvs_loss
@@ -237,21 +237,12 @@ def recalibrate_batchnorm(model: ZipMVS, loader: DataLoader, batches: int, devic
     ``batches`` batches of ``loader`` (forward only, training-mode statistics, no parameter
     change). With one source per batch the running averages follow whichever source came last;
     a fresh pooled estimate serves every source."""
-    norms = batchnorm_layers(model)
-    momenta = [m.momentum for m in norms]
-    for m in norms:
-        m.reset_running_stats()
-        m.momentum = None  # cumulative average
     model.train()
-    try:
-        with torch.no_grad():
-            for i, batch in enumerate(loader):
-                if i >= batches:
-                    break
-                _forward(model, _to_device(batch, device))
-    finally:
-        for m, momentum in zip(norms, momenta):
-            m.momentum = momentum
+    with reestimated_statistics(batchnorm_layers(model)), torch.no_grad():
+        for i, batch in enumerate(loader):
+            if i >= batches:
+                break
+            _forward(model, _to_device(batch, device))
 
 
 class Trainer:
