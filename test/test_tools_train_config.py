@@ -255,7 +255,12 @@ def test_interval_cap_comes_from_the_flag_else_the_initial_weights(tmp_path: Pat
 
     capped = save_checkpoint(tmp_path / "capped.pt", ZipMVS(ZipMVSConfig(interval_cap=1.25, interval_cap_px=90.0)))
     plain = save_checkpoint(tmp_path / "plain.pt", ZipMVS())
-    caps = lambda *flags: train._interval_caps(train.parse_run(["--run-dir", "r", *flags]).options)  # noqa: E731
+    biased = save_checkpoint(tmp_path / "biased.pt", ZipMVS(ZipMVSConfig(coarse_feature_bias=True)))
+
+    def caps(*flags: str) -> dict:
+        fields = train._inherited_config(train.parse_run(["--run-dir", "r", *flags]).options)
+        return {k: v for k, v in fields.items() if k.startswith("interval_cap")}
+
     assert caps() == {"interval_cap": 0.0, "interval_cap_px": 0.0}
     # Fine-tuning weights that carry caps keeps them.
     assert caps("--init", str(capped)) == {"interval_cap": 1.25, "interval_cap_px": 90.0}
@@ -263,3 +268,7 @@ def test_interval_cap_comes_from_the_flag_else_the_initial_weights(tmp_path: Pat
     # A flag wins over the checkpoint, for its own cap only.
     assert caps("--init", str(capped), "--interval-cap", "0") == {"interval_cap": 0.0, "interval_cap_px": 90.0}
     assert caps("--interval-cap-px", "100") == {"interval_cap": 0.0, "interval_cap_px": 100.0}
+    # The level-3 output bias is a parameter of the weights: it comes with them.
+    inherit = lambda *flags: train._inherited_config(train.parse_run(["--run-dir", "r", *flags]).options)  # noqa: E731
+    assert inherit("--init", str(biased))["coarse_feature_bias"] is True
+    assert inherit("--init", str(plain))["coarse_feature_bias"] is False and inherit()["coarse_feature_bias"] is False

@@ -92,6 +92,14 @@ def test_ablation_initialises_from_full_weights(tmp_path: Path) -> None:
     save_checkpoint(tmp_path / "small.pt", ZipMVS(ZipMVSConfig(use_gds=False)))
     with pytest.raises(CheckpointError, match="lacks"):
         Trainer(tmp_path / "b", items, None, settings, init_weights=tmp_path / "small.pt")
+    # A parameter of a layer this model has but without it (out3's bias of centred level-3
+    # features) is never dropped silently: the weights need their own architecture flag.
+    save_checkpoint(tmp_path / "biased.pt", ZipMVS(ZipMVSConfig(coarse_feature_bias=True)))
+    with pytest.raises(CheckpointError, match="coarse_feature_bias"):
+        Trainer(tmp_path / "c", items, None, settings, init_weights=tmp_path / "biased.pt")
+    biased = Trainer(tmp_path / "d", items, None, settings, model_config=ZipMVSConfig(coarse_feature_bias=True),
+                     init_weights=tmp_path / "biased.pt")
+    assert biased.model.fpn.out3.bias is not None
 
 
 def test_batchnorm_recalibration_pools_the_sources(tmp_path: Path) -> None:

@@ -329,19 +329,24 @@ def _metadata(args: argparse.Namespace, data: TrainingData) -> dict:
     }
 
 
-def _interval_caps(args: argparse.Namespace) -> dict[str, float]:
-    """interval_cap and interval_cap_px: each from its flag when given, else the --init
-    checkpoint's value (weights that carry a cap keep it when fine-tuned), else 0."""
+def _inherited_config(args: argparse.Namespace) -> dict[str, float | bool]:
+    """Config fields weights carry into a fine-tune: interval_cap and interval_cap_px, each
+    from its flag when given, else the --init checkpoint's value (weights that carry a cap keep
+    it when fine-tuned), else 0; coarse_feature_bias from the --init checkpoint (its out3 bias is
+    a parameter of those weights: zipmvs-centre-features --levels 3), else off."""
     init = read_checkpoint(args.init)["config"] if args.init is not None and Path(args.init).is_file() else {}
     flags = {"interval_cap": args.interval_cap, "interval_cap_px": args.interval_cap_px}
-    return {name: float(flag if flag is not None else init.get(name, 0.0)) for name, flag in flags.items()}
+    fields: dict[str, float | bool] = {name: float(flag if flag is not None else init.get(name, 0.0))
+                                       for name, flag in flags.items()}
+    fields["coarse_feature_bias"] = bool(init.get("coarse_feature_bias", False))
+    return fields
 
 
 def _train(args: argparse.Namespace, data: TrainingData) -> dict[str, float]:
     """Build the Trainer for these arguments (in this process) and run it; returns the last
     validation metrics (empty on data-parallel ranks other than 0)."""
     config = ZipMVSConfig(use_gds=not args.no_gds, ddr_spacing=args.ddr_spacing,
-                          hypothesis_offsets=args.hypothesis_offsets, **_interval_caps(args))
+                          hypothesis_offsets=args.hypothesis_offsets, **_inherited_config(args))
     trainer = Trainer(args.run_dir, data.train, data.val or None, _settings(args, data), model_config=config,
                       init_weights=args.init, metadata=_metadata(args, data), export_best=args.export_best)
     return trainer.run(progress=not args.no_progress)

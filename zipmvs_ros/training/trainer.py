@@ -223,6 +223,15 @@ def select_trainable(model: torch.nn.Module, prefixes: tuple[str, ...]) -> list[
     return chosen
 
 
+def _has_module(model: torch.nn.Module, path: str) -> bool:
+    """Whether ``model`` has a submodule at dotted ``path``."""
+    try:
+        model.get_submodule(path)
+    except AttributeError:
+        return False
+    return True
+
+
 def set_training_mode(model: torch.nn.Module, freeze_batchnorm: bool) -> None:
     """``model.train()``; with ``freeze_batchnorm`` every BatchNorm then goes back to inference
     mode (running statistics used, not updated)."""
@@ -330,6 +339,10 @@ class Trainer:
         result = self.model.load_state_dict(state, strict=False)
         if result.missing_keys:
             raise CheckpointError(f"{path} lacks {len(result.missing_keys)} parameters of this model, e.g. {result.missing_keys[0]}")
+        kept = [k for k in result.unexpected_keys if _has_module(self.model, k.rsplit(".", 1)[0])]
+        if kept:
+            raise CheckpointError(f"{path} has {len(kept)} parameters this model's layers lack, e.g. {kept[0]}: the "
+                                  "weights were built with another architecture flag (e.g. coarse_feature_bias)")
         if result.unexpected_keys:
             LOG.info("initialising from %s without %d parameters of dropped blocks", path, len(result.unexpected_keys))
         LOG.info("initialised from %s", path)
