@@ -1,0 +1,53 @@
+# Session 14: meant as levels 1 and 3 centred (zipmvs-centre-features --levels 1,3) with view_weights,regularizers.3,regularizers.1,refine trained (rate 3e-4, band 0.05, EMA 0.99, frozen BatchNorm, 2,000 steps, seed 21).
+# But the trainer of that time built the model without coarse_feature_bias and dropped fpn.out3.bias (fixed since: it refuses), so what ran is: level 1 centred, level-3 features NOT centred, the view-weight and level-3 regulariser BatchNorm statistics re-estimated for a centred level-3 cost, then trained.
+# 2026-12-22 on the 2-core AMD EPYC VM, 1 thread, niced, 2-3 runs side by side. Results: docs/precision.md (session 14). Finished record: no checkpoint kept.
+run-dir: runs/c13_lr3e4_b05_s21
+steps: 2000
+batch-size: 2
+lr: 0.0003
+size: 384x512
+views: 5
+family: mixed
+train-scenes: 200
+train-start: 0
+val-scenes: 8
+mvsnet: []
+no-synthetic: false
+middlebury: ../shared/data/middlebury_eval3_q
+middlebury-val: Adirondack,Pipes,Vintage
+sevenscenes: ../shared/data/sevenscenes_seq
+sevenscenes-val: 4
+crop: 128x160
+scale-range:
+- 0.7
+- 1.0
+no-augment: false
+mix: synthetic=0.34,middlebury=0.33,sevenscenes=0.33
+val-size: 256x320
+validate-every: 400
+validate-start: true
+no-gds: false
+ddr-spacing: adaptive
+hypothesis-offsets: false
+interval-cap: null
+interval-cap-px: 0.0
+bn-recalibrate: 0
+train-only: view_weights,regularizers.3,regularizers.1,refine
+freeze-batchnorm: true
+gds-choice-loss: true
+slot-loss: 0.0
+loss-weights: ''
+fine-inlier-band: 0.05
+ema-decay: 0.99
+export-best: null
+cache-dir: runs/cache
+device: cpu
+threads: 1
+processes: 1
+workers: 0
+seed: 21
+checkpoint-every: 50
+init: runs/centre13_init.pt
+export: null
+no-progress: true
+verbose: false
