@@ -10,7 +10,6 @@ from zipmvs_ros.errors import ConfigError
 from zipmvs_ros.model.checkpoint import load_model, read_checkpoint
 from zipmvs_ros.model.feature_centring import (
     feature_means,
-    level1_feature_mean,
     remove_level1_feature_mean,
     remove_level3_feature_mean,
     with_coarse_feature_bias,
@@ -39,7 +38,7 @@ def _run(model, item):  # noqa: ANN001, ANN202 - test helper
 def test_edit_removes_the_level1_mean_and_changes_nothing_else_upstream() -> None:
     model = load_model()
     items = [_item(1), _item(2)]
-    mean = level1_feature_mean(model, [i["images"][0] for i in items])
+    mean = feature_means(model, [i["images"][0] for i in items])[1]
     feats0, out0, gds0 = _run(model, items[0])
     assert float(mean.pow(2).mean().sqrt()) > 1.0  # the shipped weights' level-1 features carry a mean
     residual = remove_level1_feature_mean(model, mean)
@@ -53,14 +52,14 @@ def test_edit_removes_the_level1_mean_and_changes_nothing_else_upstream() -> Non
     spec0, spec1 = gds0[0][..., 2:-2, 2:-2], gds1[0][..., 2:-2, 2:-2]
     assert torch.allclose(spec1, spec0, rtol=1e-4, atol=1e-5)
     # The means over the images it was estimated on are now near zero.
-    assert float(level1_feature_mean(model, [i["images"][0] for i in items]).abs().max()) < 1e-4
+    assert float(feature_means(model, [i["images"][0] for i in items])[1].abs().max()) < 1e-4
 
 
 def test_edit_makes_the_level1_cost_peak_at_gt() -> None:
     model = load_model()
     item = _item(11)
     before = cost_profile(model, [("s", item)], step=0.02, half_width=8)["s"]["level1"]
-    remove_level1_feature_mean(model, level1_feature_mean(model, [item["images"][0]]))
+    remove_level1_feature_mean(model, feature_means(model, [item["images"][0]])[1])
     after = cost_profile(model, [("s", item)], step=0.02, half_width=8)["s"]["level1"]
     assert before["feature_mean_ratio"] > 1.0 > 5 * after["feature_mean_ratio"]
     assert before["peak_contrast"] < 0.2 < after["peak_contrast"]
@@ -91,7 +90,7 @@ def test_edit_refuses_a_wrong_shape() -> None:
     with pytest.raises(ConfigError, match="shape"):
         remove_level1_feature_mean(load_model(), torch.zeros(3))
     with pytest.raises(ConfigError, match="no images"):
-        level1_feature_mean(load_model(), [])
+        feature_means(load_model(), [])
 
 
 def test_centre_features_tool(tmp_path) -> None:  # noqa: ANN001 - pytest fixture

@@ -24,11 +24,10 @@ those features: the view-weight network and the level-3 regulariser then need re
 """
 from __future__ import annotations
 
+from dataclasses import replace
 from typing import Iterable
 
 import torch
-
-from dataclasses import replace
 
 from zipmvs_ros.errors import ConfigError
 from zipmvs_ros.model.zipmvs import ZipMVS
@@ -55,11 +54,6 @@ def feature_means(model: ZipMVS, images: Iterable[torch.Tensor]) -> dict[int, to
     if count == 0:
         raise ConfigError("feature mean: no images given")
     return {level: s / count for level, s in sorted(sums.items())}
-
-
-def level1_feature_mean(model: ZipMVS, images: Iterable[torch.Tensor]) -> torch.Tensor:
-    """(C1,) average level-1 channel mean over ``images`` (see :func:`feature_means`)."""
-    return feature_means(model, images)[1]
 
 
 def with_coarse_feature_bias(model: ZipMVS) -> ZipMVS:
@@ -92,7 +86,7 @@ def remove_level1_feature_mean(model: ZipMVS, mean: torch.Tensor) -> float:
     """Edit ``model`` in place so its level-1 features are ``f - mean`` (module docstring).
 
     Args:
-        mean: (C1,) as returned by :func:`level1_feature_mean`.
+        mean: (C1,) the level-1 entry of :func:`feature_means`.
 
     Returns:
         The residual ||out1.W δ + mean|| (0 up to rounding when out1.W has full row rank).
@@ -116,5 +110,5 @@ def remove_level1_feature_mean(model: ZipMVS, mean: torch.Tensor) -> float:
         return float((w_out @ delta + mean).norm())
 
 
-__all__ = ["feature_means", "level1_feature_mean", "remove_level1_feature_mean", "with_coarse_feature_bias",
+__all__ = ["feature_means", "remove_level1_feature_mean", "with_coarse_feature_bias",
            "remove_level3_feature_mean"]
