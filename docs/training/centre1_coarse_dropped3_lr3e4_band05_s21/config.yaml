@@ -1,7 +1,7 @@
 # Session 14: meant as levels 1 and 3 centred (zipmvs-centre-features --levels 1,3) with view_weights,regularizers.3,regularizers.1,refine trained (rate 3e-4, band 0.05, EMA 0.99, frozen BatchNorm, 2,000 steps, seed 21).
 # But the trainer of that time built the model without coarse_feature_bias and dropped fpn.out3.bias (fixed since: it refuses), so what ran is: level 1 centred, level-3 features NOT centred, the view-weight and level-3 regulariser BatchNorm statistics re-estimated for a centred level-3 cost, then trained.
 # 2026-12-22 on the 2-core AMD EPYC VM, 1 thread, niced, 2-3 runs side by side. Results: docs/precision.md (session 14). Finished record: no checkpoint kept.
-run-dir: runs/c13_lr3e4_b05_s21
+run-dir: runs/centre1_coarse_dropped3_lr3e4_band05_s21
 steps: 2000
 batch-size: 2
 lr: 0.0003

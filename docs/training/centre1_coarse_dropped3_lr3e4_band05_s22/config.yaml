@@ -1,6 +1,6 @@
 # Session 14: as centre1_coarse_dropped3_lr3e4_band05_s21 (the level-3 bias dropped by the trainer), seed 22.
 # 2026-12-22 on the 2-core AMD EPYC VM, 1 thread, niced, 2-3 runs side by side. Results: docs/precision.md (session 14). Stopped after step 1,200 (the bias bug found); checkpoint removed.
-run-dir: runs/c13_lr3e4_b05_s22
+run-dir: runs/centre1_coarse_dropped3_lr3e4_band05_s22
 steps: 2000
 batch-size: 2
 lr: 0.0003

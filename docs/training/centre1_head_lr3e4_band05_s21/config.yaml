@@ -1,7 +1,7 @@
 # Session 14: level-1 features centred; head (regularizers.1,refine) at rate 3e-4, --fine-inlier-band 0.05, EMA 0.99, frozen BatchNorm, --validate-start, 2,000 steps, seed 21.
 # Init: runs/centre_init.pt = zipmvs-centre-features --levels 1 --weights <d461594's zipmvs.pt> --out runs/centre_init.pt --middlebury ../shared/data/middlebury_eval3_q --sevenscenes ../shared/data/sevenscenes_seq --synthetic 8
 # 2026-12-22 on the 2-core AMD EPYC VM, 1 thread, niced, 2-3 runs side by side. Results: docs/precision.md (session 14). Finished record: no checkpoint kept.
-run-dir: runs/ch_lr3e4_b05_s21
+run-dir: runs/centre1_head_lr3e4_band05_s21
 steps: 2000
 batch-size: 2
 lr: 0.0003

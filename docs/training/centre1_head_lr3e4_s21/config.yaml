@@ -1,7 +1,7 @@
 # Session 14: level-1 features centred; head (regularizers.1,refine) at rate 3e-4, EMA 0.99, no band (plain loss), frozen BatchNorm, 2,000 steps planned, seed 21.
 # Init: runs/centre_init.pt = zipmvs-centre-features --levels 1 --weights <d461594's zipmvs.pt> --out runs/centre_init.pt --middlebury ../shared/data/middlebury_eval3_q --sevenscenes ../shared/data/sevenscenes_seq --synthetic 8
 # 2026-12-22 on the 2-core AMD EPYC VM, 1 thread, niced, 2-3 runs side by side. Results: docs/precision.md (session 14). Stopped after step 800 (behind the band-0.05 arm); checkpoint removed.
-run-dir: runs/ch_lr3e4_s21
+run-dir: runs/centre1_head_lr3e4_s21
 steps: 2000
 batch-size: 2
 lr: 0.0003

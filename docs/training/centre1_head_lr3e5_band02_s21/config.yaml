@@ -1,7 +1,7 @@
 # Session 14: level-1 features centred, then session 13's head recipe (ab800_fbn_nocap_head_band02: regularizers.1,refine, band 0.02, rate 3e-5, EMA 0.995, frozen BatchNorm, 800 steps), seed 21.
 # Init: runs/centre_init.pt = zipmvs-centre-features --levels 1 --weights <d461594's zipmvs.pt> --out runs/centre_init.pt --middlebury ../shared/data/middlebury_eval3_q --sevenscenes ../shared/data/sevenscenes_seq --synthetic 8
 # 2026-12-22 on the 2-core AMD EPYC VM, 1 thread, niced, 2-3 runs side by side. Results: docs/precision.md (session 14). Finished record: no checkpoint kept.
-run-dir: runs/centre_head_s21
+run-dir: runs/centre1_head_lr3e5_band02_s21
 steps: 800
 batch-size: 2
 lr: 3e-05

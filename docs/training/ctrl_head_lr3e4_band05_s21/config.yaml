@@ -1,6 +1,6 @@
 # Session 14: control of centre1_head_lr3e4_band05_s21: the same run from d461594's weights as they are (runs/init_d461594.pt = git show d461594:zipmvs_ros/weights/zipmvs.pt), seed 21.
 # 2026-12-22 on the 2-core AMD EPYC VM, 1 thread, niced, 2-3 runs side by side. Results: docs/precision.md (session 14). Finished record: no checkpoint kept.
-run-dir: runs/ctrl_lr3e4_b05_s21
+run-dir: runs/ctrl_head_lr3e4_band05_s21
 steps: 2000
 batch-size: 2
 lr: 0.0003
@@ -50,3 +50,7 @@ init: runs/init_d461594.pt
 export: null
 no-progress: true
 verbose: false
+init-weights:
+  commit: d46159463f5face83696d43e5609576acfec0d75
+  path: zipmvs_ros/weights/zipmvs.pt
+  sha256: 3e65e0f1191cefa5d21be7fc202db126cdb181977383cfb437f0cc802debd679
