@@ -1,0 +1,53 @@
+# Session 14: levels 1 and 3 centred (zipmvs-centre-features --levels 1,3, so coarse_feature_bias), then every stage but the feature pyramid trained (--train-only view_weights,regularizers,ddr,gds,refine): rate 2e-4 (the paper's decays from step 3,000), --fine-inlier-band 0.05, EMA 0.995, frozen BatchNorm, --validate-start, 6,000 steps, seed 21, 2 threads.
+# Init: runs/centre13_init.pt = zipmvs-centre-features --levels 1,3 --weights <d461594's zipmvs.pt> --out runs/centre13_init.pt --middlebury ../shared/data/middlebury_eval3_q --sevenscenes ../shared/data/sevenscenes_seq --synthetic 8
+# 2026-12-22 14:13-14:56 on the 2-core AMD EPYC VM, niced, alone. Results: docs/precision.md (session 14). Finished record: no checkpoint kept.
+run-dir: runs/centre13_stages_lr2e4_band05_s21
+steps: 6000
+batch-size: 2
+lr: 0.0002
+size: 384x512
+views: 5
+family: mixed
+train-scenes: 200
+train-start: 0
+val-scenes: 8
+mvsnet: []
+no-synthetic: false
+middlebury: ../shared/data/middlebury_eval3_q
+middlebury-val: Adirondack,Pipes,Vintage
+sevenscenes: ../shared/data/sevenscenes_seq
+sevenscenes-val: 4
+crop: 128x160
+scale-range:
+- 0.7
+- 1.0
+no-augment: false
+mix: synthetic=0.34,middlebury=0.33,sevenscenes=0.33
+val-size: 256x320
+validate-every: 400
+validate-start: true
+no-gds: false
+ddr-spacing: adaptive
+hypothesis-offsets: false
+interval-cap: null
+interval-cap-px: 0.0
+bn-recalibrate: 0
+train-only: view_weights,regularizers,ddr,gds,refine
+freeze-batchnorm: true
+gds-choice-loss: true
+slot-loss: 0.0
+loss-weights: ''
+fine-inlier-band: 0.05
+ema-decay: 0.995
+export-best: null
+cache-dir: runs/cache
+device: cpu
+threads: 2
+processes: 1
+workers: 0
+seed: 21
+checkpoint-every: 50
+init: runs/centre13_init.pt
+export: null
+no-progress: true
+verbose: false
