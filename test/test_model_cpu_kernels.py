@@ -297,14 +297,20 @@ def _inputs(v: int = 3, h: int = 64, w: int = 80) -> tuple[torch.Tensor, ...]:
     return images, K, poses, torch.tensor([0.5]), torch.tensor([6.0])
 
 
-def test_network_with_kernel_gives_the_eager_depth(kernels: ck.CpuKernels) -> None:
-    torch.manual_seed(0)
-    model = ZipMVS(ZipMVSConfig()).eval()
+def _fused_matches_eager(model: ZipMVS):  # noqa: ANN202 - test helper
+    """``model``'s eager output on the default inputs, after checking that the fused kernels
+    (``use_cpu_kernels``, left on) give the same depth and confidence."""
     eager = predict(model, *_inputs())
     model.use_cpu_kernels = True
     fused = predict(model, *_inputs())
     torch.testing.assert_close(fused.depth, eager.depth, rtol=1e-4, atol=1e-5)
     torch.testing.assert_close(fused.confidence, eager.confidence, rtol=1e-4, atol=1e-4)
+    return eager
+
+
+def test_network_with_kernel_gives_the_eager_depth(kernels: ck.CpuKernels) -> None:
+    torch.manual_seed(0)
+    _fused_matches_eager(ZipMVS(ZipMVSConfig()).eval())
 
 
 def test_folded_network_with_kernels_gives_the_folded_eager_depth(
@@ -463,12 +469,7 @@ def test_folded_network_with_hypothesis_offsets_gives_the_eager_depth(kernels: c
     model = ZipMVS(ZipMVSConfig(hypothesis_offsets=True)).eval()
     for level in ("1", "2"):
         torch.nn.init.normal_(model.regularizers[level].enc0[0].weight, std=0.3)
-    model = fold_batchnorm(model)
-    eager = predict(model, *_inputs())
-    model.use_cpu_kernels = True
-    fused = predict(model, *_inputs())
-    torch.testing.assert_close(fused.depth, eager.depth, rtol=1e-4, atol=1e-5)
-    torch.testing.assert_close(fused.confidence, eager.confidence, rtol=1e-4, atol=1e-4)
+    _fused_matches_eager(fold_batchnorm(model))
 
 
 @pytest.mark.parametrize("cap", [{"interval_cap": 1.0}, {"interval_cap_px": 5.0}], ids=["relative", "pixels"])
@@ -479,12 +480,8 @@ def test_network_with_an_interval_cap_gives_the_eager_depth_on_the_kernels(kerne
     plain = fold_batchnorm(ZipMVS(ZipMVSConfig()).eval())
     capped = fold_batchnorm(ZipMVS(ZipMVSConfig(**cap)).eval())
     capped.load_state_dict(plain.state_dict())
-    eager = predict(capped, *_inputs())
+    eager = _fused_matches_eager(capped)
     assert not torch.allclose(eager.depth, predict(plain, *_inputs()).depth)
-    capped.use_cpu_kernels = True
-    fused = predict(capped, *_inputs())
-    torch.testing.assert_close(fused.depth, eager.depth, rtol=1e-4, atol=1e-5)
-    torch.testing.assert_close(fused.confidence, eager.confidence, rtol=1e-4, atol=1e-4)
 
 
 def test_network_with_a_coarse_feature_bias_gives_the_eager_depth_on_the_kernels(kernels: ck.CpuKernels) -> None:
@@ -496,9 +493,5 @@ def test_network_with_a_coarse_feature_bias_gives_the_eager_depth_on_the_kernels
     state = plain.state_dict()
     state["fpn.out3.bias"] = torch.linspace(-0.5, 0.5, biased.fpn.out3.out_channels)
     biased.load_state_dict(state)
-    eager = predict(biased, *_inputs())
+    eager = _fused_matches_eager(biased)
     assert not torch.allclose(eager.depth, predict(plain, *_inputs()).depth)
-    biased.use_cpu_kernels = True
-    fused = predict(biased, *_inputs())
-    torch.testing.assert_close(fused.depth, eager.depth, rtol=1e-4, atol=1e-5)
-    torch.testing.assert_close(fused.confidence, eager.confidence, rtol=1e-4, atol=1e-4)

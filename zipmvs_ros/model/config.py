@@ -25,7 +25,7 @@ class ZipMVSConfig:
     # The pyramid's 1x1 output conv at 1/8 carries a bias. PatchmatchNet's has none, so the
     # level-3 features keep whatever channel mean the ReLU'd deepest map gives them, and in the
     # group-wise correlation that mean buries the aligned term (docs/precision.md, session 14:
-    # `zipmvs-centre-features --level 3` sets the bias to minus the mean). False: PatchmatchNet's.
+    # `zipmvs-centre-features --levels 3` sets the bias to minus the mean). False: PatchmatchNet's.
     coarse_feature_bias: bool = False
     # Level 3: hypotheses uniform in inverse depth over [d_min, d_max].
     coarse_hypotheses: int = 48

@@ -1,7 +1,7 @@
 """Take the per-channel mean out of the level-1 (and level-3) features by editing biases.
 
 Why: the group-wise correlation of features f = m + δ is m·m + m·(δ_0 + δ_i) + δ_0·δ_i. Trained
-as shipped (d461594), the level-1 features carry channel means 2.6 times their spatial spread,
+as shipped (d461594), the level-1 features carry channel means 2.4 times their spatial spread,
 nearly the same on every image (docs/precision.md, session 14); the term m·δ_i(warped), which
 follows the source's texture, drowns the aligned term δ_0·δ_i, and the level-1 cost does not peak
 at the true depth (``training.cost_profile``). Removing m makes it peak there.

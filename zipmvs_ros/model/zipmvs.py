@@ -39,6 +39,13 @@ from zipmvs_ros.model.cpu_kernels import (
     view_weight_layers,
 )
 
+def sources_from_reference(world_T_cam: torch.Tensor) -> torch.Tensor:
+    """(B, V, 4, 4) camera-to-world poses, reference first -> (B, V-1, 4, 4) src_T_ref, float32
+    (inverted in float64)."""
+    poses = world_T_cam.double()
+    return (torch.linalg.inv(poses[:, 1:]) @ poses[:, :1]).float()
+
+
 class SourceFeatures:
     """Source-view pyramid features per the config's ``source_features`` mode.
 
@@ -301,8 +308,7 @@ class ZipMVS(nn.Module):
         cfg = self.config
         d_min = depth_min.float()
         d_max = depth_max.float()
-        poses = world_T_cam.double()
-        src_T_ref = (torch.linalg.inv(poses[:, 1:]) @ poses[:, :1]).float()  # (B, V-1, 4, 4)
+        src_T_ref = sources_from_reference(world_T_cam)
         Ks = intrinsics.float()
 
         kernels = self._cpu_kernels(images)

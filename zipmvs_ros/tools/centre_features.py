@@ -40,7 +40,8 @@ from zipmvs_ros.model.feature_centring import (
 from zipmvs_ros.model.layers import batchnorm_layers, reestimated_statistics
 from zipmvs_ros.model.zipmvs import ZipMVS
 from zipmvs_ros.tools.cli_common import fail, parse_size, setup_logging
-from zipmvs_ros.tools.train import DEFAULT_MIDDLEBURY_VAL
+from zipmvs_ros.tools.train import DEFAULT_MIDDLEBURY_VAL, middlebury_split
+from zipmvs_ros.training.trainer import forward_batch
 
 LOG = logging.getLogger("zipmvs.centre_features")
 #: Per centred level, the modules whose input the edit changes (BatchNorm statistics re-estimated).
@@ -68,9 +69,8 @@ def build_parser() -> argparse.ArgumentParser:
 def training_samples(args: argparse.Namespace) -> Iterator[dict[str, torch.Tensor]]:
     """Full-size training samples (never the held-back scenes or the 7-Scenes validation block)."""
     if args.middlebury is not None:
-        held = {n for n in args.middlebury_val.split(",") if n}
-        names = [f.name for f in middlebury_stereo.scene_folders(args.middlebury) if f.name not in held]
-        for vs in middlebury_stereo.load_scenes(args.middlebury, names):
+        train_names, _ = middlebury_split(args.middlebury, args.middlebury_val)
+        for vs in middlebury_stereo.load_scenes(args.middlebury, train_names):
             yield frames_to_item(vs.frames, vs.depth_min, vs.depth_max, inference_size(vs.frames[0].hw))
     if args.sevenscenes is not None:
         seq = open_sequence(args.sevenscenes)
@@ -94,8 +94,7 @@ def reestimate_batchnorm(model: ZipMVS, modules: tuple[str, ...], samples: list[
     try:
         with reestimated_statistics(norms), torch.no_grad():
             for s in samples:
-                b = {k: v.unsqueeze(0) for k, v in s.items()}
-                model(b["images"], b["intrinsics"], b["world_T_cam"].double(), b["depth_min"], b["depth_max"])
+                forward_batch(model, {k: v.unsqueeze(0) for k, v in s.items()})
     finally:
         model.eval()
     return len(norms)
@@ -128,8 +127,9 @@ def main(argv: list[str] | None = None) -> int:
         if 3 in levels:
             model = with_coarse_feature_bias(model)
             remove_level3_feature_mean(model, means[3])
-        for level in levels:
-            record[f"removed_mean_rms_level{level}"] = float(means[level].pow(2).mean().sqrt())
+        removed = {level: float(means[level].pow(2).mean().sqrt()) for level in levels}
+        for level, rms in removed.items():
+            record[f"removed_mean_rms_level{level}"] = rms
         modules = tuple(m for level in levels for m in RECALIBRATED[level])
         layers = reestimate_batchnorm(model, modules, samples)
         record["batchnorm_reestimated"] = list(modules)
@@ -140,7 +140,7 @@ def main(argv: list[str] | None = None) -> int:
         return fail(str(exc))
     LOG.info("centred the features of level(s) %s over %d training samples (%s); %d BatchNorm layers re-estimated; "
              "wrote %s", ",".join(map(str, levels)), len(samples),
-             ", ".join(f"level {lvl} mean rms {float(means[lvl].pow(2).mean().sqrt()):.3f}" for lvl in levels),
+             ", ".join(f"level {lvl} mean rms {rms:.3f}" for lvl, rms in removed.items()),
              layers, args.out)
     return 0
 

@@ -250,9 +250,7 @@ def build_datasets(args: argparse.Namespace) -> TrainingData:
                 cache_dir / f"val_{args.family}_{val_hw[0]}x{val_hw[1]}_v{args.views}",
             )
     if args.middlebury is not None:
-        held = [n for n in args.middlebury_val.split(",") if n]
-        names = [p.name for p in middlebury_stereo.scene_folders(args.middlebury)]
-        train_names = [n for n in names if n not in held]
+        train_names, held = middlebury_split(args.middlebury, args.middlebury_val)
         if not train_names:
             raise ConfigError("every Middlebury scene is held back for validation")
         parts.append(("middlebury", _wrap(ViewSetDataset(middlebury_stereo.load_scenes(args.middlebury, train_names)), args)))
@@ -327,6 +325,13 @@ def _metadata(args: argparse.Namespace, data: TrainingData) -> dict:
         "mvsnet": [str(p) for p in args.mvsnet],
         "processes": args.processes,
     }
+
+
+def middlebury_split(root: Path, held_back: str) -> tuple[list[str], list[str]]:
+    """(training, held-back) Middlebury scene names under ``root``; ``held_back`` is the
+    comma-separated --middlebury-val list."""
+    held = [n for n in held_back.split(",") if n]
+    return [p.name for p in middlebury_stereo.scene_folders(root) if p.name not in held], held
 
 
 def _inherited_config(args: argparse.Namespace) -> dict[str, float | bool]:

@@ -27,7 +27,7 @@ from torch.nn import functional as F
 
 from zipmvs_ros.errors import ConfigError
 from zipmvs_ros.model.hypotheses import uniform_inverse_hypotheses
-from zipmvs_ros.model.zipmvs import SourceFeatures, ZipMVS
+from zipmvs_ros.model.zipmvs import SourceFeatures, ZipMVS, sources_from_reference
 
 LEVELS = (3, 2, 1)
 
@@ -98,8 +98,7 @@ def add_sample(model: ZipMVS, batch: dict[str, torch.Tensor], profiles: dict[int
     if images.shape[0] != 1:
         raise ConfigError("the cost profile sweeps one sample at a time")
     Ks = batch["intrinsics"].float()
-    poses = batch["world_T_cam"].double()
-    src_T_ref = (torch.linalg.inv(poses[:, 1:]) @ poses[:, :1]).float()
+    src_T_ref = sources_from_reference(batch["world_T_cam"])
     d_min, d_max = batch["depth_min"].float(), batch["depth_max"].float()
     ref = model.fpn(images[:, 0])
     sources = SourceFeatures(model.fpn, images, "cache")

@@ -43,8 +43,9 @@ from torch.nn import functional as F
 from zipmvs_ros.errors import ConfigError
 from zipmvs_ros.model.hypotheses import clamp_inverse_to_range
 from zipmvs_ros.model.layers import batchnorm_layers
-from zipmvs_ros.model.zipmvs import ZipMVS, ZipMVSOutput
+from zipmvs_ros.model.zipmvs import ZipMVS
 from zipmvs_ros.training.speculator_report import speculation_replaced_by_input
+from zipmvs_ros.training.trainer import forward_batch
 
 THRESHOLDS = (0.01, 0.02, 0.05, 0.10)
 QUANTILES = (0.1, 0.25, 0.5, 0.75, 0.9)
@@ -177,16 +178,12 @@ class _Pool:
         return np.concatenate(parts) if parts else np.zeros(0)
 
 
-def _forward(model: ZipMVS, batch: dict[str, torch.Tensor]) -> ZipMVSOutput:
-    return model(batch["images"], batch["intrinsics"], batch["world_T_cam"].double(), batch["depth_min"], batch["depth_max"])
-
-
 def _sample_stats(model: ZipMVS, batch: dict[str, torch.Tensor], pool: _Pool) -> None:
     """Add one sample's pixels to ``pool`` (the keys of :func:`precision_budget`'s report)."""
     gt = batch["depth_gt"][:, None].float()
     valid = gt > 0
     size = tuple(gt.shape[2:])
-    out = _forward(model, batch)
+    out = forward_batch(model, batch)
     for level in (3, 2, 1):
         pool.add(f"stage/level{level}", _rel(_at(out.levels[level].depth, size), gt, valid))
     pool.add("stage/level1_bilinear", _rel(_at(out.levels[1].depth, size, "bilinear"), gt, valid))
@@ -234,7 +231,7 @@ def _sample_stats(model: ZipMVS, batch: dict[str, torch.Tensor], pool: _Pool) ->
             stack.enter_context(centre_replaced_by_gt(model, level, gt))
             if symmetric and model.config.use_gds:
                 stack.enter_context(speculation_replaced_by_input(model))
-            cf = _forward(model, batch)
+            cf = forward_batch(model, batch)
         for stage_level in (2, 1):
             if stage_level <= level:
                 pool.add(f"cf/{name}/level{stage_level}", _rel(_at(cf.levels[stage_level].depth, size), gt, valid))
@@ -250,7 +247,7 @@ def _sample_stats(model: ZipMVS, batch: dict[str, torch.Tensor], pool: _Pool) ->
     managers = [(name, interval_scaled(model, level, factor)) for name, level, factor in INTERVAL_SENSITIVITIES]
     for name, manager in managers + [("batchnorm_per_image", batchnorm_per_image(model))]:
         with manager:
-            sv = _forward(model, batch)
+            sv = forward_batch(model, batch)
         pool.add(f"sens/{name}/level1", _rel(_at(sv.levels[1].depth, size), gt, valid))
         pool.add(f"sens/{name}/refined", _rel(sv.depth, gt, valid))
 

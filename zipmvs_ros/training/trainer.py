@@ -111,7 +111,8 @@ def _to_device(batch: dict[str, torch.Tensor], device: torch.device) -> dict[str
     return {k: v.to(device) for k, v in batch.items()}
 
 
-def _forward(model: ZipMVS, batch: dict[str, torch.Tensor]) -> Any:
+def forward_batch(model: ZipMVS, batch: dict[str, torch.Tensor]) -> Any:
+    """``model`` on a batched training-set dict (images, intrinsics, world_T_cam, depth range)."""
     return model(
         batch["images"], batch["intrinsics"], batch["world_T_cam"].double(), batch["depth_min"], batch["depth_max"]
     )
@@ -126,7 +127,7 @@ def evaluate_dataset(model: ZipMVS, dataset: Dataset, device: torch.device, conf
         for i in range(len(dataset)):  # type: ignore[arg-type]
             sample = dataset[i]
             batch = _to_device({k: v.unsqueeze(0) for k, v in sample.items()}, device)
-            out = _forward(model, batch)
+            out = forward_batch(model, batch)
             preds.append(out.depth[0, 0].cpu().numpy())
             confs.append(out.confidence[0, 0].cpu().numpy())
             gt = sample["depth_gt"].numpy().copy()
@@ -251,7 +252,7 @@ def recalibrate_batchnorm(model: ZipMVS, loader: DataLoader, batches: int, devic
         for i, batch in enumerate(loader):
             if i >= batches:
                 break
-            _forward(model, _to_device(batch, device))
+            forward_batch(model, _to_device(batch, device))
 
 
 class Trainer:
@@ -452,7 +453,7 @@ class Trainer:
                     group["lr"] = lr
                 batch = _to_device(next(batches), self.device)
                 t0 = time.perf_counter()
-                out = _forward(self.model, batch)
+                out = forward_batch(self.model, batch)
                 loss, terms = zipmvs_loss(out, batch["depth_gt"], batch["mask"], s.loss_weights)
                 self.optimizer.zero_grad(set_to_none=True)
                 loss.backward()
