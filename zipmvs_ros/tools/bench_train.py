@@ -58,7 +58,6 @@ def _time_steps(rank: int, args: argparse.Namespace, hw: tuple[int, int], out: s
     from zipmvs_ros.data.training_set import SyntheticMVSDataset
     from zipmvs_ros.model.zipmvs import ZipMVS
     from zipmvs_ros.training.loss import zipmvs_loss
-from zipmvs_ros.training.trainer import forward_batch
 
     parallel = args.processes > 1
     if parallel:
@@ -78,7 +77,7 @@ from zipmvs_ros.training.trainer import forward_batch
 
     def step() -> float:
         t0 = time.perf_counter()
-        out = forward_batch(model, batch)
+        out = model(batch["images"], batch["intrinsics"], batch["world_T_cam"].double(), batch["depth_min"], batch["depth_max"])
         loss, _ = zipmvs_loss(out, batch["depth_gt"], batch["mask"])
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
