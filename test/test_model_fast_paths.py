@@ -3,7 +3,10 @@
 Each reference below is written the direct way (concatenations, full-size sums, NCHW tensors);
 the modules' forwards are the factored / channels-last / transposed-GRU forms. Both run in
 training mode (BatchNorm on batch statistics) and are compared in value and in the gradients
-of every parameter and input.
+of every parameter and input. They run in float64: the fast and direct forms sum in different
+orders, and in float32 that rounding depends on the thread count (a suite that had set one thread
+earlier made the pyramid's values differ by 2e-5), while in float64 it is 1e-14 and the tolerances
+can be tight enough to catch a wrong term.
 """
 from __future__ import annotations
 
@@ -15,6 +18,10 @@ from zipmvs_ros.model.cost_volume import ViewWeightNet
 from zipmvs_ros.model.fpn import FeaturePyramid
 from zipmvs_ros.model.gds import DepthSpeculator, _from_normalised_inverse, _to_normalised_inverse
 from zipmvs_ros.model.refine import DepthRefinement
+
+F64 = torch.float64
+VALUE_TOL = 1e-10  # absolute, on outputs of order 1
+GRAD_TOL = 1e-9  # relative to each gradient's largest entry
 
 
 def _grads(module: nn.Module, inputs: list[torch.Tensor], loss: torch.Tensor) -> list[torch.Tensor]:
@@ -41,9 +48,9 @@ def reference_pyramid(fpn: FeaturePyramid, image: torch.Tensor) -> dict[int, tor
 
 def test_factored_pyramid_equals_reference_with_gradients() -> None:
     torch.manual_seed(0)
-    fpn = FeaturePyramid().train()
-    image = torch.rand(2, 3, 44, 60, requires_grad=True)  # odd level sizes: 22x30, 11x15, 6x8
-    weights = {lvl: torch.randn(f.shape) for lvl, f in reference_pyramid(fpn, image).items()}
+    fpn = FeaturePyramid().double().train()
+    image = torch.rand(2, 3, 44, 60, dtype=F64, requires_grad=True)  # odd level sizes: 22x30, 11x15, 6x8
+    weights = {lvl: torch.randn(f.shape, dtype=F64) for lvl, f in reference_pyramid(fpn, image).items()}
 
     def loss(feats: dict[int, torch.Tensor]) -> torch.Tensor:
         return sum((feats[lvl] * weights[lvl]).sum() for lvl in (1, 2, 3))
@@ -51,8 +58,8 @@ def test_factored_pyramid_equals_reference_with_gradients() -> None:
     ref, fast = reference_pyramid(fpn, image), fpn(image)
     for lvl in (1, 2, 3):
         assert fast[lvl].shape == ref[lvl].shape
-        assert torch.allclose(fast[lvl], ref[lvl], atol=1e-5)
-    _assert_close(_grads(fpn, [image], loss(fast)), _grads(fpn, [image], loss(ref)), 1e-4)
+        assert torch.allclose(fast[lvl], ref[lvl], rtol=0.0, atol=VALUE_TOL)
+    _assert_close(_grads(fpn, [image], loss(fast)), _grads(fpn, [image], loss(ref)), GRAD_TOL)
 
 
 def reference_speculator(gds: DepthSpeculator, feature: torch.Tensor, depth_up: torch.Tensor,
@@ -89,21 +96,21 @@ def reference_speculator(gds: DepthSpeculator, feature: torch.Tensor, depth_up: 
 
 def test_speculator_equals_concatenated_gru_with_gradients() -> None:
     torch.manual_seed(1)
-    gds = DepthSpeculator(16, directions=4, radius=3.0, samples=4, hidden=8).train()
+    gds = DepthSpeculator(16, directions=4, radius=3.0, samples=4, hidden=8).double().train()
     nn.init.normal_(gds.offset_conv.weight, std=0.05)  # learned offsets away from zero
-    feature = torch.randn(2, 16, 12, 18, requires_grad=True)
-    depth_up = (torch.rand(2, 1, 12, 18) * 3 + 1.5).requires_grad_()
-    d_min, d_max = torch.tensor([1.0, 1.2]), torch.tensor([5.0, 6.0])
+    feature = torch.randn(2, 16, 12, 18, dtype=F64, requires_grad=True)
+    depth_up = (torch.rand(2, 1, 12, 18, dtype=F64) * 3 + 1.5).requires_grad_()
+    d_min, d_max = torch.tensor([1.0, 1.2], dtype=F64), torch.tensor([5.0, 6.0], dtype=F64)
     ref = reference_speculator(gds, feature, depth_up, d_min, d_max)
     fast = gds(feature, depth_up, d_min, d_max)
     for a, r in zip(fast, ref):
-        assert torch.allclose(a, r, rtol=1e-5, atol=1e-6)
-    weights = [torch.randn(t.shape) for t in ref]
+        assert torch.allclose(a, r, rtol=0.0, atol=VALUE_TOL)
+    weights = [torch.randn(t.shape, dtype=F64) for t in ref]
 
     def loss(outs: tuple[torch.Tensor, ...]) -> torch.Tensor:
         return sum((o * wt).sum() for o, wt in zip(outs, weights))
 
-    _assert_close(_grads(gds, [feature, depth_up], loss(fast)), _grads(gds, [feature, depth_up], loss(ref)), 1e-4)
+    _assert_close(_grads(gds, [feature, depth_up], loss(fast)), _grads(gds, [feature, depth_up], loss(ref)), GRAD_TOL)
 
 
 def reference_refinement(ref: DepthRefinement, image: torch.Tensor, depth: torch.Tensor,
@@ -119,29 +126,30 @@ def reference_refinement(ref: DepthRefinement, image: torch.Tensor, depth: torch
 
 def test_channels_last_refinement_equals_reference_with_gradients() -> None:
     torch.manual_seed(2)
-    refine = DepthRefinement().train()
-    image = torch.rand(2, 3, 24, 32, requires_grad=True)
-    depth = (torch.rand(2, 1, 12, 16) * 3 + 1).requires_grad_()
-    d_min, d_max = torch.tensor([1.0, 0.8]), torch.tensor([4.0, 5.0])
+    refine = DepthRefinement().double().train()
+    image = torch.rand(2, 3, 24, 32, dtype=F64, requires_grad=True)
+    depth = (torch.rand(2, 1, 12, 16, dtype=F64) * 3 + 1).requires_grad_()
+    d_min, d_max = torch.tensor([1.0, 0.8], dtype=F64), torch.tensor([4.0, 5.0], dtype=F64)
     ref = reference_refinement(refine, image, depth, d_min, d_max)
     fast = refine(image, depth, d_min, d_max)
-    assert fast.is_contiguous() and torch.allclose(fast, ref, atol=1e-5)
-    weight = torch.randn(ref.shape)
+    assert fast.is_contiguous() and torch.allclose(fast, ref, rtol=0.0, atol=VALUE_TOL)
+    weight = torch.randn(ref.shape, dtype=F64)
     _assert_close(
-        _grads(refine, [image, depth], (fast * weight).sum()), _grads(refine, [image, depth], (ref * weight).sum()), 1e-4
+        _grads(refine, [image, depth], (fast * weight).sum()), _grads(refine, [image, depth], (ref * weight).sum()),
+        GRAD_TOL,
     )
 
 
 def test_view_weights_as_matrix_products_equal_1x1_convs_with_gradients() -> None:
     torch.manual_seed(3)
-    net = ViewWeightNet(8).train()
-    corr = torch.randn(2, 8, 5, 6, 7, requires_grad=True)
+    net = ViewWeightNet(8).double().train()
+    corr = torch.randn(2, 8, 5, 6, 7, dtype=F64, requires_grad=True)
 
     def reference(c: torch.Tensor) -> torch.Tensor:
         b, g, d, h, w = c.shape
         return torch.sigmoid(net.net(c.reshape(b, g, d * h, w)).reshape(b, 1, d, h, w).amax(dim=2))
 
     ref, fast = reference(corr), net(corr)
-    assert fast.shape == (2, 1, 6, 7) and torch.allclose(fast, ref, atol=1e-6)
-    weight = torch.randn(ref.shape)
-    _assert_close(_grads(net, [corr], (fast * weight).sum()), _grads(net, [corr], (ref * weight).sum()), 1e-4)
+    assert fast.shape == (2, 1, 6, 7) and torch.allclose(fast, ref, rtol=0.0, atol=VALUE_TOL)
+    weight = torch.randn(ref.shape, dtype=F64)
+    _assert_close(_grads(net, [corr], (fast * weight).sum()), _grads(net, [corr], (ref * weight).sum()), GRAD_TOL)
