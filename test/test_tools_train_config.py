@@ -246,6 +246,10 @@ def test_loss_weights_reweight_the_named_depth_terms_only() -> None:
     for bad in ("slot1=1", "refined=-1", "refined=x", "refined=nan"):
         with pytest.raises(SystemExit):
             train.parse_run(["--run-dir", "r", "--loss-weights", bad])
+    assert weights.fine_reachable_only is False and weights.fine_inlier_band == 0.0
+    both = train._loss_weights(train.parse_run(["--run-dir", "r", "--fine-reachable-only",
+                                                "--fine-inlier-band", "0.05"]).options)
+    assert both.fine_reachable_only is True and both.fine_inlier_band == 0.05
 
 
 def test_interval_cap_comes_from_the_flag_else_the_initial_weights(tmp_path: Path) -> None:

@@ -193,6 +193,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fine-inlier-band", type=float, default=0.0, metavar="B",
                    help="level-1 and refined loss terms: leave out pixels with relative error >= B (a truncated L1; "
                         "training/loss.py LossWeights.fine_inlier_band; 0: off)")
+    p.add_argument("--fine-reachable-only", action="store_true",
+                   help="level-1 and refined loss terms: leave out pixels whose GT lies outside level 1's hypothesis "
+                        "span, the coarse levels' errors level 1 cannot reach (training/loss.py "
+                        "LossWeights.fine_reachable_only; combines with --fine-inlier-band)")
     p.add_argument("--ema-decay", type=float, default=0.0, metavar="D",
                    help="keep an exponential moving average of the weights (decay D per step, e.g. 0.99); "
                         "validation scores it beside the raw weights and best.pt is the average (0: off)")
@@ -308,7 +312,7 @@ def _loss_weights(args: argparse.Namespace) -> LossWeights:
     if not 0.0 <= args.fine_inlier_band < math.inf:
         raise ConfigError(f"--fine-inlier-band must be a finite share >= 0 (0: off), got {args.fine_inlier_band}")
     return LossWeights(**gds, slot2=args.slot_loss, slot1=args.slot_loss, fine_inlier_band=args.fine_inlier_band,
-                       **args.loss_weights)
+                       fine_reachable_only=args.fine_reachable_only, **args.loss_weights)
 
 
 def _metadata(args: argparse.Namespace, data: TrainingData) -> dict:

@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import torch
 from torch.nn import functional as F
 
+from zipmvs_ros.errors import ConfigError
 from zipmvs_ros.model.zipmvs import ZipMVSOutput
 
 
@@ -39,6 +40,11 @@ class LossWeights:
     #: the precision stages learn from the pixels they can make precise rather than from gross
     #: errors the coarse levels made (0: off, the paper's loss).
     fine_inlier_band: float = 0.0
+    #: True: the level-1 and refined depth terms leave out pixels whose GT lies outside level 1's
+    #: hypothesis span (:func:`reachable_at_level1`): the coarse levels' gross errors, which level
+    #: 1 cannot reach, rather than, as the band does, every pixel the network currently gets wrong
+    #: (the band also drops the pixels level 1 should learn to recover from an off centre).
+    fine_reachable_only: bool = False
 
 
 #: The :class:`LossWeights` fields that weight a relative-L1 depth term (zipmvs-train
@@ -55,17 +61,43 @@ def _gt_at(depth_gt: torch.Tensor, mask: torch.Tensor, size: tuple[int, int]) ->
     return gt, m > 0.5
 
 
-def relative_l1(pred: torch.Tensor, depth_gt: torch.Tensor, mask: torch.Tensor, band: float = 0.0) -> torch.Tensor:
+def relative_l1(pred: torch.Tensor, depth_gt: torch.Tensor, mask: torch.Tensor, band: float = 0.0,
+                keep: torch.Tensor | None = None) -> torch.Tensor:
     """Mean |pred - gt| / gt over valid pixels; with ``band`` > 0 the pixels whose relative
-    error is at least ``band`` contribute 0 (still counted in the mean). pred (B, 1, h, w);
-    depth_gt, mask (B, H, W)."""
+    error is at least ``band`` contribute 0, and so do the pixels where ``keep`` is False (both
+    still counted in the mean). pred (B, 1, h, w); depth_gt, mask (B, H, W); keep (B, 1, h, w)
+    bool or None."""
     gt, m = _gt_at(depth_gt, mask, tuple(pred.shape[2:]))
     if not bool(m.any()):
         return pred.sum() * 0.0
-    err = ((pred - gt).abs() / gt.clamp_min(1e-6))[m]
+    err = (pred - gt).abs() / gt.clamp_min(1e-6)
+    if keep is not None:
+        if keep.shape != err.shape:
+            raise ConfigError(f"keep mask {tuple(keep.shape)} does not match the prediction {tuple(err.shape)}")
+        err = torch.where(keep, err, torch.zeros_like(err))
+    err = err[m]
     if band > 0:
         err = torch.where(err.detach() < band, err, torch.zeros_like(err))
     return err.mean()
+
+
+def reachable_at_level1(output: ZipMVSOutput, depth_gt: torch.Tensor, mask: torch.Tensor,
+                        size: tuple[int, int]) -> torch.Tensor:
+    """Pixels whose GT lies inside level 1's hypothesis span (lowest to highest of its sorted
+    depths), at ``size`` (level 1's own or the input's; the span is nearest-upsampled).
+
+    Args:
+        output: network output; depth_gt, mask: (B, H, W).
+    Returns:
+        (B, 1, *size) bool, no gradient.
+    """
+    hyp = output.levels[1].hypotheses.detach()
+    lo, hi = hyp[:, :1], hyp[:, -1:]
+    if tuple(lo.shape[2:]) != tuple(size):
+        lo = F.interpolate(lo, size=size, mode="nearest")
+        hi = F.interpolate(hi, size=size, mode="nearest")
+    gt, _ = _gt_at(depth_gt, mask, size)
+    return (gt >= lo) & (gt <= hi)
 
 
 def speculation_terms(
@@ -152,11 +184,15 @@ def zipmvs_loss(
         mask: (B, H, W) bool, valid GT pixels.
     """
     w = weights or LossWeights()
+    level1_keep = refined_keep = None
+    if w.fine_reachable_only:
+        level1_keep = reachable_at_level1(output, depth_gt, mask, tuple(output.levels[1].depth.shape[2:]))
+        refined_keep = reachable_at_level1(output, depth_gt, mask, tuple(output.depth.shape[2:]))
     terms: dict[str, tuple[float, torch.Tensor]] = {
         "level3": (w.level3, relative_l1(output.levels[3].depth, depth_gt, mask)),
         "level2": (w.level2, relative_l1(output.levels[2].depth, depth_gt, mask)),
-        "level1": (w.level1, relative_l1(output.levels[1].depth, depth_gt, mask, w.fine_inlier_band)),
-        "refined": (w.refined, relative_l1(output.depth, depth_gt, mask, w.fine_inlier_band)),
+        "level1": (w.level1, relative_l1(output.levels[1].depth, depth_gt, mask, w.fine_inlier_band, level1_keep)),
+        "refined": (w.refined, relative_l1(output.depth, depth_gt, mask, w.fine_inlier_band, refined_keep)),
     }
     for level, weight in ((2, w.speculative2), (1, w.speculative1)):
         lvl = output.levels[level]
