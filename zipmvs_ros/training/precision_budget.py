@@ -15,6 +15,10 @@ depth nearest-upsampled, as ``zipmvs-eval`` scores the refined output):
   (quantiles), and the share of pixels whose centre error exceeds the half-span (out of reach);
 * ``bracketed``: on level-1 pixels whose GT lies between two adjacent hypotheses, the gap between
   them and the regressed error, both relative (quantiles), and the share within 2 %;
+* ``recovery``: level-1 pixels binned by their centre's relative error (:data:`CENTRE_ERROR_BINS`),
+  and per bin the pixels' share, level 1's within 2 %, the GDS hypothesis's within 2 % and the
+  nearest hypothesis's within 2 % (oracle): whether level 1 refines good centres (below 2 %) or
+  recovers from off ones (2-8 %), and whether the right depth was on offer there;
 * ``ceiling``: what a perfect stage would give, from GT alone: GT at level 1's size brought back
   (nearest) to the input size ("level1_resolution"), and GT at level 2's size upsampled to level
   1's as the centre is (``bilinear``, the paper's U) or with ``nearest``, scored against GT at
@@ -51,6 +55,8 @@ THRESHOLDS = (0.01, 0.02, 0.05, 0.10)
 QUANTILES = (0.1, 0.25, 0.5, 0.75, 0.9)
 STAGES = ("level3", "level2", "level1", "level1_bilinear", "refined")
 COUNTERFACTUALS = ("gt_centre_level2", "gt_centre_level1", "gt_centre_and_speculation_level1")
+#: Edges of the centre-error bins of ``recovery`` (relative; the last bin is open).
+CENTRE_ERROR_BINS = (0.0, 0.005, 0.01, 0.02, 0.04, 0.08)
 #: Factors on the DDR offsets of the interval sensitivities (both fine levels, one at a time).
 INTERVAL_FACTORS = (0.7, 1.4)
 #: (name, level, factor) of each interval sensitivity.
@@ -209,6 +215,11 @@ def _sample_stats(model: ZipMVS, batch: dict[str, torch.Tensor], pool: _Pool) ->
     pool.add("interval/centre_error", _np(centre_err[v1]))
     reach = torch.where(gt1 >= centre, hyp1[:, -1:] - centre, centre - hyp1[:, :1])
     pool.add("interval/out_of_reach", _np(((gt1 - centre).abs() > reach)[v1]))
+    pool.add("recovery/level1", _rel(lvl1.depth, gt1, v1))
+    if lvl1.speculative is not None:
+        pool.add("recovery/speculative", _rel(lvl1.speculative, gt1, v1))
+    nearest = (hyp1 - gt1).abs().min(dim=1, keepdim=True).values
+    pool.add("recovery/oracle", _np((nearest / gt1.clamp_min(1e-9))[v1]))
     below = (hyp1 <= gt1).sum(dim=1, keepdim=True)  # index of the first hypothesis above GT
     inside = v1 & (below > 0) & (below < hyp1.shape[1])
     upper = below.clamp(1, hyp1.shape[1] - 1)
@@ -252,6 +263,26 @@ def _sample_stats(model: ZipMVS, batch: dict[str, torch.Tensor], pool: _Pool) ->
         pool.add(f"sens/{name}/refined", _rel(sv.depth, gt, valid))
 
 
+def _recovery(pool: _Pool) -> list[dict[str, float]]:
+    """Per centre-error bin: [lo, hi) edges, share of pixels, and the within-2 % shares of level 1,
+    the GDS hypothesis (NaN without GDS) and the nearest hypothesis."""
+    centre, level1, oracle = pool.get("interval/centre_error"), pool.get("recovery/level1"), pool.get("recovery/oracle")
+    spec = pool.get("recovery/speculative")
+    edges = list(CENTRE_ERROR_BINS) + [float("inf")]
+    rows = []
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        inside = (centre >= lo) & (centre < hi)
+        n = int(inside.sum())
+
+        def within_2(err: np.ndarray) -> float:
+            return float((err[inside] < 0.02).mean()) if n and err.size == centre.size else float("nan")
+
+        rows.append({"centre_error_from": lo, "centre_error_to": hi, "share": float(inside.mean()) if centre.size else 0.0,
+                     "level1_within_2pct": within_2(level1), "speculative_within_2pct": within_2(spec),
+                     "oracle_within_2pct": within_2(oracle)})
+    return rows
+
+
 def _group_report(pool: _Pool, hypotheses: int) -> dict[str, object]:
     report: dict[str, object] = {"pixels": int(pool.get("stage/refined").size)}
     report["stages"] = {s: within_shares(pool.get(f"stage/{s}")) for s in STAGES}
@@ -277,6 +308,7 @@ def _group_report(pool: _Pool, hypotheses: int) -> dict[str, object]:
         "centre_error_rel": _quantiles(pool.get("interval/centre_error")),
         "out_of_reach": float(pool.get("interval/out_of_reach").mean()),
     }
+    report["recovery"] = _recovery(pool)
     err = pool.get("bracketed/error")
     report["bracketed"] = {
         "share_of_pixels": float(pool.get("bracketed/inside").mean()),
@@ -305,7 +337,7 @@ def precision_budget(
 
     Returns:
         {group: {"pixels", "stages", "oracle", "counterfactual", "sensitivity", "ceiling", "interval",
-        "bracketed", "slots"}}.
+        "recovery", "bracketed", "slots"}}.
     """
     model.eval()
     pools: dict[str, _Pool] = {}
@@ -321,4 +353,4 @@ def precision_budget(
 
 
 __all__ = ["precision_budget", "within_shares", "centre_replaced_by_gt", "interval_scaled", "batchnorm_per_image",
-           "THRESHOLDS", "STAGES", "COUNTERFACTUALS", "SENSITIVITIES"]
+           "THRESHOLDS", "STAGES", "COUNTERFACTUALS", "SENSITIVITIES", "CENTRE_ERROR_BINS"]
