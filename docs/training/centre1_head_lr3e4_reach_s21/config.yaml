@@ -1,0 +1,54 @@
+# Session 15: centre1_head_lr3e4_band05_s21 with --fine-reachable-only instead of --fine-inlier-band 0.05 (the level-1 and refined terms keep every pixel whose GT lies in level 1's hypothesis span), seed 21; otherwise the same: head (regularizers.1,refine) at rate 3e-4, EMA 0.99, frozen BatchNorm, --validate-start, 2,000 steps.
+# Init: runs/centre_init.pt = zipmvs-centre-features --levels 1 --weights <d461594's zipmvs.pt> --out runs/centre_init.pt --middlebury ../shared/data/middlebury_eval3_q --sevenscenes ../shared/data/sevenscenes_seq --synthetic 8
+# 2026-12-25 01:48-02:19 on the 2-core AMD EPYC VM, 1 thread, niced, 2-3 processes side by side. Results: docs/precision.md (session 15). Finished record: no checkpoint kept.
+run-dir: runs/centre1_head_lr3e4_reach_s21
+steps: 2000
+batch-size: 2
+lr: 0.0003
+size: 384x512
+views: 5
+family: mixed
+train-scenes: 200
+train-start: 0
+val-scenes: 8
+mvsnet: []
+no-synthetic: false
+middlebury: ../shared/data/middlebury_eval3_q
+middlebury-val: Adirondack,Pipes,Vintage
+sevenscenes: ../shared/data/sevenscenes_seq
+sevenscenes-val: 4
+crop: 128x160
+scale-range:
+- 0.7
+- 1.0
+no-augment: false
+mix: synthetic=0.34,middlebury=0.33,sevenscenes=0.33
+val-size: 256x320
+validate-every: 400
+validate-start: true
+no-gds: false
+ddr-spacing: adaptive
+hypothesis-offsets: false
+interval-cap: null
+interval-cap-px: 0.0
+bn-recalibrate: 0
+train-only: regularizers.1,refine
+freeze-batchnorm: true
+gds-choice-loss: true
+slot-loss: 0.0
+loss-weights: ''
+fine-inlier-band: 0.0
+fine-reachable-only: true
+ema-decay: 0.99
+export-best: null
+cache-dir: runs/cache
+device: cpu
+threads: 1
+processes: 1
+workers: 0
+seed: 21
+checkpoint-every: 50
+init: runs/centre_init.pt
+export: null
+no-progress: true
+verbose: false
