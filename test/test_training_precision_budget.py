@@ -132,6 +132,7 @@ def test_budget_report_is_consistent() -> None:
     recovery = entry["recovery"]
     assert [r["centre_error_from"] for r in recovery] == list(CENTRE_ERROR_BINS)
     assert all(a["centre_error_to"] == b["centre_error_from"] for a, b in zip(recovery, recovery[1:]))
+    assert recovery[-1]["centre_error_to"] is None  # the open last bin
     assert sum(r["share"] for r in recovery) == pytest.approx(1.0)
     for row in recovery:
         for key in ("level1_within_2pct", "speculative_within_2pct", "oracle_within_2pct"):
@@ -148,6 +149,7 @@ def test_budget_report_is_consistent() -> None:
     assert "### synthetic" in table and "gt_centre_level1: level1" in table
     assert "sensitivity batchnorm_per_image: refined" in table
     assert "- centre error 0.0-0.5 %" in table and "nearest hypothesis" in table
+    assert f"- centre error >= {100 * CENTRE_ERROR_BINS[-1]:.1f} %" in table and "inf" not in table
 
 
 def test_budget_refuses_samples_without_gt() -> None:
@@ -168,6 +170,11 @@ def test_precision_report_cli(tmp_path, capsys) -> None:  # noqa: ANN001 - pytes
     assert gds_report.main([]) == 1
     out = tmp_path / "budget.json"
     assert precision_report.main(["--synthetic", "1", "--size", "64x80", "--threads", "1", "--json", str(out)]) == 0
-    report = json.loads(out.read_text())["report"]
+    def refuse(constant: str) -> None:
+        raise ValueError(f"non-strict JSON constant {constant}")
+
+    # Strict JSON: no NaN / Infinity (the open last recovery bin, the shares of an empty bin).
+    report = json.loads(out.read_text(), parse_constant=refuse)["report"]
+    assert report["synthetic"]["recovery"][-1]["centre_error_to"] is None
     assert set(report) == {"synthetic"} and report["synthetic"]["pixels"] > 0
     assert "| refined |" in capsys.readouterr().out

@@ -1,10 +1,12 @@
-"""Small helpers shared by the command-line tools: logging set-up and argument parsing."""
+"""Small helpers shared by the command-line tools: logging set-up, argument parsing, strict JSON."""
 from __future__ import annotations
 
 import argparse
+import json
 import logging
+import math
 import sys
-
+from typing import Any
 
 
 def setup_logging(verbose: bool = False) -> None:
@@ -44,3 +46,22 @@ def fail(message: str) -> int:
     """Log an error for the user and return the exit code 1."""
     logging.getLogger("zipmvs").error("%s", message)
     return 1
+
+
+def finite_or_null(value: Any) -> Any:
+    """``value`` with every NaN or infinite float (in nested dicts, lists and tuples) replaced by None.
+
+    ``json.dumps`` writes those as ``NaN`` / ``Infinity``, which Python reads back but strict JSON
+    parsers (jq, browsers, most other languages) refuse."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: finite_or_null(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [finite_or_null(v) for v in value]
+    return value
+
+
+def strict_json(value: Any, indent: int | None = 2) -> str:
+    """Strict JSON text of ``value``: non-finite floats become null (:func:`finite_or_null`)."""
+    return json.dumps(finite_or_null(value), indent=indent, allow_nan=False)

@@ -16,7 +16,6 @@ Example:
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 from pathlib import Path
 
@@ -27,7 +26,7 @@ from zipmvs_ros.data.sevenscenes import open_sequence, view_set_gt_agreement
 from zipmvs_ros.errors import ZipMVSError
 from zipmvs_ros.model.checkpoint import load_model
 from zipmvs_ros.tools.analysis_samples import add_sample_arguments, grouped_samples, prepare
-from zipmvs_ros.tools.cli_common import fail, setup_logging
+from zipmvs_ros.tools.cli_common import fail, setup_logging, strict_json
 from zipmvs_ros.tools.evaluate import sevenscenes_cases
 from zipmvs_ros.tools.train import DEFAULT_MIDDLEBURY_VAL
 from zipmvs_ros.training.cost_profile import cost_profile
@@ -76,7 +75,10 @@ def format_report(report: dict[str, dict[str, object]]) -> str:
         lines.append(f"- level-1 half-span / depth (median) {100 * interval['half_span_rel']['q50']:.1f} %, centre error "
                      f"(median) {100 * interval['centre_error_rel']['q50']:.1f} %, out of reach {100 * interval['out_of_reach']:.1f} %")
         for row in entry.get("recovery", []):  # type: ignore[attr-defined]
-            lines.append(f"- centre error {100 * row['centre_error_from']:.1f}-{100 * row['centre_error_to']:.1f} % "
+            upper = row["centre_error_to"]
+            span = (f"{100 * row['centre_error_from']:.1f}-{100 * upper:.1f} %" if upper is not None
+                    else f">= {100 * row['centre_error_from']:.1f} %")
+            lines.append(f"- centre error {span} "
                          f"({100 * row['share']:.1f} % of level-1 pixels): level 1 within 2 % on "
                          f"{100 * row['level1_within_2pct']:.1f} %, GDS {100 * row['speculative_within_2pct']:.1f} %, "
                          f"nearest hypothesis {100 * row['oracle_within_2pct']:.1f} %")
@@ -125,7 +127,8 @@ def main(argv: list[str] | None = None) -> int:
         return fail(str(exc))
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({"weights": str(args.weights or "shipped"), "report": report}, indent=2) + "\n")
+        # Strict JSON: shares of empty bins (NaN) are written as null.
+        args.json.write_text(strict_json({"weights": str(args.weights or "shipped"), "report": report}) + "\n")
     print(format_report(report))
     return 0
 

@@ -37,6 +37,7 @@ Pixels are pooled per dataset group, as ``trainer.evaluate_dataset`` scores a va
 """
 from __future__ import annotations
 
+import math
 from contextlib import ExitStack, contextmanager
 from typing import Iterable, Iterator
 
@@ -264,8 +265,8 @@ def _sample_stats(model: ZipMVS, batch: dict[str, torch.Tensor], pool: _Pool) ->
 
 
 def _recovery(pool: _Pool) -> list[dict[str, float]]:
-    """Per centre-error bin: [lo, hi) edges, share of pixels, and the within-2 % shares of level 1,
-    the GDS hypothesis (NaN without GDS) and the nearest hypothesis."""
+    """Per centre-error bin: [lo, hi) edges (hi None for the last, open bin), share of pixels, and the
+    within-2 % shares of level 1, the GDS hypothesis (NaN without GDS) and the nearest hypothesis."""
     centre, level1, oracle = pool.get("interval/centre_error"), pool.get("recovery/level1"), pool.get("recovery/oracle")
     spec = pool.get("recovery/speculative")
     edges = list(CENTRE_ERROR_BINS) + [float("inf")]
@@ -277,7 +278,9 @@ def _recovery(pool: _Pool) -> list[dict[str, float]]:
         def within_2(err: np.ndarray) -> float:
             return float((err[inside] < 0.02).mean()) if n and err.size == centre.size else float("nan")
 
-        rows.append({"centre_error_from": lo, "centre_error_to": hi, "share": float(inside.mean()) if centre.size else 0.0,
+        # The last bin is open: its upper edge is None (JSON null), not infinity.
+        rows.append({"centre_error_from": lo, "centre_error_to": hi if math.isfinite(hi) else None,
+                     "share": float(inside.mean()) if centre.size else 0.0,
                      "level1_within_2pct": within_2(level1), "speculative_within_2pct": within_2(spec),
                      "oracle_within_2pct": within_2(oracle)})
     return rows
