@@ -5,11 +5,13 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import pytest
 import torch
 from torch.utils.data import ConcatDataset
 
 from zipmvs_ros.data.synthetic import make_sample
 from zipmvs_ros.data.training_set import frames_to_item
+from zipmvs_ros.errors import ConfigError
 from zipmvs_ros.model.checkpoint import load_model, read_checkpoint
 from zipmvs_ros.training.trainer import Trainer, TrainSettings, selection_score
 
@@ -25,6 +27,22 @@ def _items(seeds: list[int], views: int, hw: tuple[int, int] = (64, 80)) -> list
 def test_selection_score_is_the_mean_share_within_2pct() -> None:
     assert selection_score({"a": {"within_2pct": 0.2}, "b": {"within_2pct": 0.6}}) == 0.4
     assert selection_score({"a": {"within_2pct": float("nan")}, "b": {"within_2pct": 0.6}}) == 0.6
+    assert selection_score({"a": {"within_2pct": 0.2}, "b": {"within_2pct": 0.6}}, ("a",)) == 0.2
+
+
+def test_best_is_chosen_on_the_named_validation_sets_only(tmp_path: Path) -> None:
+    torch.set_num_threads(1)
+    train = _items([1, 2], 2)
+    val = {"pairs": _items([5], 2), "held_back": _items([6], 2)}
+    with pytest.raises(ConfigError, match="middlebury, which are not validation sets.*pairs, held_back"):
+        Trainer(tmp_path / "bad", train, val, TrainSettings(steps=1, batch_size=2, workers=0, select_on=("middlebury",)))
+    settings = TrainSettings(steps=1, batch_size=2, lr=1e-3, workers=0, checkpoint_every=1, validate_every=1,
+                             select_on=("pairs",))
+    Trainer(tmp_path / "run", train, val, settings).run(progress=False)
+    record = json.loads((tmp_path / "run" / "best.json").read_text())
+    # The score is the named set's share alone; the mean over every set is logged beside it.
+    assert record["score"] == record["pairs"]["within_2pct"]
+    assert record["score_all"] == pytest.approx((record["pairs"]["within_2pct"] + record["held_back"]["within_2pct"]) / 2)
 
 
 def test_train_validate_export_and_resume(tmp_path: Path) -> None:

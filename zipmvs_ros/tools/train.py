@@ -179,6 +179,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--train-only", type=parse_prefixes, default=(), metavar="MODULE,...",
                    help="train only the parameters under these module names, e.g. regularizers.1,refine (the rest "
                         "keep the start's values; default: everything)")
+    p.add_argument("--select-on", type=parse_prefixes, default=(), metavar="SET,...",
+                   help="choose best.pt by these validation sets only (synthetic, middlebury, sevenscenes; the "
+                        "others are still scored and logged). Default: all. Leave out a set you will report, "
+                        "e.g. --select-on synthetic,sevenscenes when zipmvs-eval's held-back Middlebury is the judge")
     p.add_argument("--freeze-batchnorm", action="store_true",
                    help="train with every BatchNorm in inference mode: the starting running statistics are used "
                         "and kept (fine-tuning; incompatible with --bn-recalibrate)")
@@ -298,6 +302,7 @@ def _settings(args: argparse.Namespace, data: TrainingData) -> TrainSettings:
         bn_recalibration_batches=args.bn_recalibrate,
         freeze_batchnorm=args.freeze_batchnorm,
         train_only=tuple(args.train_only),
+        select_on=tuple(args.select_on),
         ema_decay=args.ema_decay,
         loss_weights=_loss_weights(args),
         part_weights=tuple(data.weights) if isinstance(data.train, ConcatDataset) else (),

@@ -68,6 +68,10 @@ class TrainSettings:
     #: train only the parameters under these module names (dotted prefixes such as
     #: "regularizers.1" or "refine"); the rest keep the start's values. Empty: train everything.
     train_only: tuple[str, ...] = ()
+    #: choose best.pt by the validation sets with these names only (the rest are still scored and
+    #: logged, their mean beside it as "score_all"). Empty: every set. Leave out a set that a later
+    #: evaluation reports, so that "best" is not chosen on the numbers it is judged by.
+    select_on: tuple[str, ...] = ()
 
     def validate(self) -> None:
         if self.steps < 1 or self.batch_size < 1:
@@ -160,9 +164,11 @@ def _drop_records_after(log_path: Path, step: int) -> None:
     LOG.info("%s: dropped %d records after step %d (resumed there)", log_path.name, len(lines) - len(kept), step)
 
 
-def selection_score(metrics: dict[str, dict[str, float]]) -> float:
-    """The number the best weights are chosen by: mean "within 2 %" share over validation sets."""
-    values = [m["within_2pct"] for m in metrics.values() if math.isfinite(m.get("within_2pct", float("nan")))]
+def selection_score(metrics: dict[str, dict[str, float]], select_on: tuple[str, ...] = ()) -> float:
+    """The number the best weights are chosen by: mean "within 2 %" share over validation sets
+    (only those named in ``select_on`` when it is not empty)."""
+    values = [m["within_2pct"] for name, m in metrics.items()
+              if (not select_on or name in select_on) and math.isfinite(m.get("within_2pct", float("nan")))]
     return float(np.mean(values)) if values else float("nan")
 
 
@@ -292,6 +298,10 @@ class Trainer:
         self.val_sets: dict[str, Dataset] = (
             {} if val_set is None else dict(val_set) if isinstance(val_set, dict) else {"validation": val_set}
         )
+        unknown = sorted(set(settings.select_on) - set(self.val_sets))
+        if unknown:
+            raise ConfigError(f"select_on names {', '.join(unknown)}, which are not validation sets "
+                              f"(the run has: {', '.join(self.val_sets) or 'none'})")
         self.export_best = None if export_best is None else Path(export_best)
         self.best_score = float("-inf")
         best_json = self.run_dir / "best.json"
@@ -409,10 +419,12 @@ class Trainer:
         record: dict[str, Any] = {"step": self.step}
         kept = self.model
         if self.ema is not None:
-            record.update(raw_score=selection_score(metrics), raw=metrics)
+            record.update(raw_score=selection_score(metrics, self.settings.select_on), raw=metrics)
             metrics = self._score(self.ema.model, " (weight average)")
             kept = self.ema.model
-        score = selection_score(metrics)
+        score = selection_score(metrics, self.settings.select_on)
+        if self.settings.select_on:
+            record["score_all"] = selection_score(metrics)
         record.update(score=score, **{name: m for name, m in metrics.items()})
         with open(self.run_dir / "val_log.jsonl", "a", encoding="utf-8") as vlog:
             vlog.write(json.dumps(record) + "\n")
