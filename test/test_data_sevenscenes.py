@@ -193,3 +193,21 @@ def test_precision_report_gt_agreement_ceiling(tmp_path: Path) -> None:
     shares = sevenscenes_gt_agreement(tmp_path / "seq", 2)
     assert set(shares) == {"within_1pct", "within_2pct", "within_5pct", "within_10pct"}
     assert shares["within_1pct"] == pytest.approx(1.0)
+
+
+def test_precision_report_photometric_ceiling(tmp_path: Path) -> None:
+    """zipmvs-precision-report's photometric ceiling runs on the view sets zipmvs-eval picks: one
+    summary per reference (its four sources) and one pooled over every pair."""
+    import argparse
+
+    from zipmvs_ros.tools.precision_report import photometric_ceilings
+
+    _write_sequence(tmp_path / "seq", [0.01 * i for i in range(200)])
+    args = argparse.Namespace(middlebury=None, scenes="", sevenscenes=tmp_path / "seq", sevenscenes_frames=2)
+    report = photometric_ceilings(args)
+    assert set(report) == {"sevenscenes"}
+    entry = report["sevenscenes"]
+    assert entry["pairs"] == 8 and [len(r["peak_offsets"]) for r in entry["per_reference"]] == [4, 4]
+    assert all(r["key"].startswith("sevenscenes/seq/") for r in entry["per_reference"])
+    assert 0.0 <= entry["pairs_peak_within_1pct"] <= entry["pairs_peak_within_2pct"] <= 1.0
+    assert abs(entry["median_abs_peak_offset"]) <= 0.15 + 1e-9  # the sweep's reach

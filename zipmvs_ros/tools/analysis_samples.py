@@ -11,6 +11,7 @@ import torch
 
 from zipmvs_ros.data import middlebury_stereo
 from zipmvs_ros.data.training_set import SyntheticMVSDataset, frames_to_item, inference_size
+from zipmvs_ros.data.view_set import ViewSet
 from zipmvs_ros.tools.cli_common import parse_size
 from zipmvs_ros.tools.evaluate import sevenscenes_cases
 from zipmvs_ros.tools.train import VALIDATION_SEED_START
@@ -38,14 +39,21 @@ def prepare(args: argparse.Namespace) -> str | None:
     return None
 
 
-def grouped_samples(args: argparse.Namespace) -> Iterator[tuple[str, dict[str, torch.Tensor]]]:
-    """(group, sample) for the data ``args`` name; groups "middlebury", "sevenscenes", "synthetic"."""
+def grouped_view_sets(args: argparse.Namespace) -> Iterator[tuple[str, ViewSet]]:
+    """(group, view set) of the photographs ``args`` name, at their own size: groups "middlebury"
+    and "sevenscenes" (the synthetic scenes are rendered as samples only)."""
     if args.middlebury is not None:
         for vs in middlebury_stereo.load_scenes(args.middlebury, [n for n in args.scenes.split(",") if n] or None):
-            yield "middlebury", frames_to_item(vs.frames, vs.depth_min, vs.depth_max, inference_size(vs.frames[0].hw))
+            yield "middlebury", vs
     if args.sevenscenes is not None:
         for vs in sevenscenes_cases(args.sevenscenes, args.sevenscenes_frames, 5):
-            yield "sevenscenes", frames_to_item(vs.frames, vs.depth_min, vs.depth_max, inference_size(vs.frames[0].hw))
+            yield "sevenscenes", vs
+
+
+def grouped_samples(args: argparse.Namespace) -> Iterator[tuple[str, dict[str, torch.Tensor]]]:
+    """(group, sample) for the data ``args`` name; groups "middlebury", "sevenscenes", "synthetic"."""
+    for group, vs in grouped_view_sets(args):
+        yield group, frames_to_item(vs.frames, vs.depth_min, vs.depth_max, inference_size(vs.frames[0].hw))
     if args.synthetic > 0:
         seeds = range(VALIDATION_SEED_START, VALIDATION_SEED_START + args.synthetic)
         ds = SyntheticMVSDataset(seeds, "mixed", args.size, 5)

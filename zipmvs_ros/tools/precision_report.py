@@ -25,11 +25,12 @@ import numpy as np
 from zipmvs_ros.data.sevenscenes import open_sequence, view_set_gt_agreement
 from zipmvs_ros.errors import ZipMVSError
 from zipmvs_ros.model.checkpoint import load_model
-from zipmvs_ros.tools.analysis_samples import add_sample_arguments, grouped_samples, prepare
+from zipmvs_ros.tools.analysis_samples import add_sample_arguments, grouped_samples, grouped_view_sets, prepare
 from zipmvs_ros.tools.cli_common import fail, setup_logging, strict_json
 from zipmvs_ros.tools.evaluate import sevenscenes_cases
 from zipmvs_ros.tools.train import DEFAULT_MIDDLEBURY_VAL
 from zipmvs_ros.training.cost_profile import cost_profile
+from zipmvs_ros.training.photometric_agreement import NccSweep, summarise, view_set_photometric_agreement
 from zipmvs_ros.training.precision_budget import precision_budget, within_shares
 
 LOG = logging.getLogger("zipmvs.precision_report")
@@ -65,8 +66,16 @@ def format_report(report: dict[str, dict[str, object]]) -> str:
             for stage, shares in stages.items():
                 lines.append(_row(f"sensitivity {name}: {stage}", shares))
         for name, shares in entry["ceiling"].items():  # type: ignore[attr-defined]
-            lines.append(_row(f"ceiling (GT only): {name}", shares))
+            if name != "photometric_agreement":
+                lines.append(_row(f"ceiling (GT only): {name}", shares))
         lines.append("")
+        photo = entry["ceiling"].get("photometric_agreement")  # type: ignore[attr-defined]
+        if photo is not None:
+            lines.append(f"- photographs against GT ({photo['pairs']} pairs, NCC swept around GT): mean curve peaks within "
+                         f"1 / 2 % of GT on {100 * photo['pairs_peak_within_1pct']:.0f} / "
+                         f"{100 * photo['pairs_peak_within_2pct']:.0f} % of pairs, median |peak offset| "
+                         f"{100 * photo['median_abs_peak_offset']:.1f} %, sharpness {photo['mean_sharpness']:.3f}, "
+                         f"pixel maximum within one step {100 * photo['pixel_argmax_within_one_step']:.1f} %")
         for level, oracle in entry["oracle"].items():  # type: ignore[attr-defined]
             lines.append(f"- {level} oracle: nearest hypothesis within 1/2/5 % on "
                          f"{100 * oracle['best_within_1pct']:.1f} / {100 * oracle['best_within_2pct']:.1f} / "
@@ -107,6 +116,20 @@ def sevenscenes_gt_agreement(root: Path, frames: int) -> dict[str, float]:
     return within_shares(np.concatenate([view_set_gt_agreement(seq, vs) for vs in sevenscenes_cases(root, frames, 5)]))
 
 
+def photometric_ceilings(args: argparse.Namespace) -> dict[str, dict[str, object]]:
+    """Per group of photographs (Middlebury, 7-Scenes): do the images agree with their GT through
+    the poses? (:mod:`training.photometric_agreement`; no network.) The pooled summary of every
+    (reference, source) pair and each reference's own summary."""
+    pairs: dict[str, list[NccSweep]] = {}
+    per_reference: dict[str, list[dict[str, object]]] = {}
+    for group, vs in grouped_view_sets(args):
+        sweeps = view_set_photometric_agreement(vs.frames)
+        pairs.setdefault(group, []).extend(sweeps)
+        per_reference.setdefault(group, []).append({"key": vs.key, **summarise(sweeps),
+                                                    "peak_offsets": [s.peak_offset for s in sweeps]})
+    return {group: {**summarise(found), "per_reference": per_reference[group]} for group, found in pairs.items()}
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     setup_logging(args.verbose)
@@ -119,6 +142,8 @@ def main(argv: list[str] | None = None) -> int:
         report = precision_budget(model, samples)
         for group, profile in cost_profile(model, samples).items():
             report[group]["cost_profile"] = profile
+        for group, agreement in photometric_ceilings(args).items():
+            report[group]["ceiling"]["photometric_agreement"] = agreement  # type: ignore[index]
         if args.sevenscenes is not None:
             ceiling = report["sevenscenes"]["ceiling"]
             ceiling["gt_agreement_across_views"] = sevenscenes_gt_agreement(args.sevenscenes,  # type: ignore[index]
