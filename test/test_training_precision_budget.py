@@ -15,6 +15,7 @@ from zipmvs_ros.model.zipmvs import ZipMVS
 from zipmvs_ros.tools.precision_report import format_report
 from zipmvs_ros.training.precision_budget import (
     CENTRE_ERROR_BINS,
+    CENTRE_ERROR_BINS_LEVEL2,
     COUNTERFACTUALS,
     SENSITIVITIES,
     STAGES,
@@ -129,14 +130,15 @@ def test_budget_report_is_consistent() -> None:
         assert 0.0 <= oracle["best_within_1pct"] <= oracle["best_within_2pct"] <= oracle["best_within_5pct"] <= 1.0
     assert 0.0 <= entry["bracketed"]["share_of_pixels"] <= entry["oracle"]["level1"]["gt_in_span"] + 1e-9
     assert 0.0 <= entry["interval"]["out_of_reach"] <= 1.0
-    recovery = entry["recovery"]
-    assert [r["centre_error_from"] for r in recovery] == list(CENTRE_ERROR_BINS)
-    assert all(a["centre_error_to"] == b["centre_error_from"] for a, b in zip(recovery, recovery[1:]))
-    assert recovery[-1]["centre_error_to"] is None  # the open last bin
-    assert sum(r["share"] for r in recovery) == pytest.approx(1.0)
-    for row in recovery:
-        for key in ("level1_within_2pct", "speculative_within_2pct", "oracle_within_2pct"):
-            assert (row["share"] == 0 and math.isnan(row[key])) or 0.0 <= row[key] <= 1.0
+    for level, key, bins in ((1, "recovery", CENTRE_ERROR_BINS), (2, "recovery_level2", CENTRE_ERROR_BINS_LEVEL2)):
+        recovery = entry[key]
+        assert [r["centre_error_from"] for r in recovery] == list(bins)
+        assert all(a["centre_error_to"] == b["centre_error_from"] for a, b in zip(recovery, recovery[1:]))
+        assert recovery[-1]["centre_error_to"] is None  # the open last bin
+        assert sum(r["share"] for r in recovery) == pytest.approx(1.0)
+        for row in recovery:
+            for name in (f"level{level}_within_2pct", "speculative_within_2pct", "oracle_within_2pct"):
+                assert (row["share"] == 0 and math.isnan(row[name])) or 0.0 <= row[name] <= 1.0
     ceiling = entry["ceiling"]
     assert set(ceiling) == {"level1_resolution", "centre_bilinear", "centre_nearest"}
     # GT at level 1's size brought back by nearest is GT itself on most pixels of a smooth scene.
@@ -148,8 +150,9 @@ def test_budget_report_is_consistent() -> None:
     table = format_report(report)
     assert "### synthetic" in table and "gt_centre_level1: level1" in table
     assert "sensitivity batchnorm_per_image: refined" in table
-    assert "- centre error 0.0-0.5 %" in table and "nearest hypothesis" in table
-    assert f"- centre error >= {100 * CENTRE_ERROR_BINS[-1]:.1f} %" in table and "inf" not in table
+    assert "- level 1, centre error 0.0-0.5 %" in table and "nearest hypothesis" in table
+    assert f"- level 1, centre error >= {100 * CENTRE_ERROR_BINS[-1]:.1f} %" in table and "inf" not in table
+    assert f"- level 2, centre error >= {100 * CENTRE_ERROR_BINS_LEVEL2[-1]:.1f} %" in table
 
 
 def test_budget_refuses_samples_without_gt() -> None:

@@ -83,14 +83,16 @@ def format_report(report: dict[str, dict[str, object]]) -> str:
         interval = entry["interval"]
         lines.append(f"- level-1 half-span / depth (median) {100 * interval['half_span_rel']['q50']:.1f} %, centre error "
                      f"(median) {100 * interval['centre_error_rel']['q50']:.1f} %, out of reach {100 * interval['out_of_reach']:.1f} %")
-        for row in entry.get("recovery", []):  # type: ignore[attr-defined]
-            upper = row["centre_error_to"]
-            span = (f"{100 * row['centre_error_from']:.1f}-{100 * upper:.1f} %" if upper is not None
-                    else f">= {100 * row['centre_error_from']:.1f} %")
-            lines.append(f"- centre error {span} "
-                         f"({100 * row['share']:.1f} % of level-1 pixels): level 1 within 2 % on "
-                         f"{100 * row['level1_within_2pct']:.1f} %, GDS {100 * row['speculative_within_2pct']:.1f} %, "
-                         f"nearest hypothesis {100 * row['oracle_within_2pct']:.1f} %")
+        for level, key in ((1, "recovery"), (2, "recovery_level2")):
+            for row in entry.get(key, []):  # type: ignore[attr-defined]
+                upper = row["centre_error_to"]
+                span = (f"{100 * row['centre_error_from']:.1f}-{100 * upper:.1f} %" if upper is not None
+                        else f">= {100 * row['centre_error_from']:.1f} %")
+                lines.append(f"- level {level}, centre error {span} "
+                             f"({100 * row['share']:.1f} % of level-{level} pixels): level {level} within 2 % on "
+                             f"{100 * row[f'level{level}_within_2pct']:.1f} %, "
+                             f"GDS {100 * row['speculative_within_2pct']:.1f} %, "
+                             f"nearest hypothesis {100 * row['oracle_within_2pct']:.1f} %")
         bracketed = entry["bracketed"]
         lines.append(f"- GT between two level-1 hypotheses on {100 * bracketed['share_of_pixels']:.1f} %: gap (median) "
                      f"{100 * bracketed['gap_rel']['q50']:.2f} %, regressed within 2 % on {100 * bracketed['within_2pct']:.1f} %")

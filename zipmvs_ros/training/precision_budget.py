@@ -19,6 +19,8 @@ depth nearest-upsampled, as ``zipmvs-eval`` scores the refined output):
   and per bin the pixels' share, level 1's within 2 %, the GDS hypothesis's within 2 % and the
   nearest hypothesis's within 2 % (oracle): whether level 1 refines good centres (below 2 %) or
   recovers from off ones (2-8 %), and whether the right depth was on offer there;
+* ``recovery_level2``: the same for level 2 at its own size, its centre being level 3's depth
+  (bilinear), binned by :data:`CENTRE_ERROR_BINS_LEVEL2` (level 3 is often far more than 8 % off);
 * ``ceiling``: what a perfect stage would give, from GT alone: GT at level 1's size brought back
   (nearest) to the input size ("level1_resolution"), and GT at level 2's size upsampled to level
   1's as the centre is (``bilinear``, the paper's U) or with ``nearest``, scored against GT at
@@ -58,6 +60,8 @@ STAGES = ("level3", "level2", "level1", "level1_bilinear", "refined")
 COUNTERFACTUALS = ("gt_centre_level2", "gt_centre_level1", "gt_centre_and_speculation_level1")
 #: Edges of the centre-error bins of ``recovery`` (relative; the last bin is open).
 CENTRE_ERROR_BINS = (0.0, 0.005, 0.01, 0.02, 0.04, 0.08)
+#: Edges of the bins of ``recovery_level2`` (level 2's centre is level 3's depth).
+CENTRE_ERROR_BINS_LEVEL2 = (0.0, 0.01, 0.02, 0.04, 0.08, 0.16)
 #: Factors on the DDR offsets of the interval sensitivities (both fine levels, one at a time).
 INTERVAL_FACTORS = (0.7, 1.4)
 #: (name, level, factor) of each interval sensitivity.
@@ -203,6 +207,19 @@ def _sample_stats(model: ZipMVS, batch: dict[str, torch.Tensor], pool: _Pool) ->
         in_span = (hyp[:, :1] <= gt) & (gt <= hyp[:, -1:])
         pool.add(f"oracle/level{level}/in_span", _np(in_span[valid]))
 
+    # Level 2 at its own resolution, binned by its centre's (level 3's) error.
+    lvl2 = out.levels[2]
+    h2 = tuple(lvl2.depth.shape[2:])
+    gt2 = _at(gt, h2)
+    v2 = gt2 > 0
+    centre2 = _at(out.levels[3].depth, h2, "bilinear")
+    pool.add("recovery2/centre_error", _rel(centre2, gt2, v2))
+    pool.add("recovery2/level", _rel(lvl2.depth, gt2, v2))
+    if lvl2.speculative is not None:
+        pool.add("recovery2/speculative", _rel(lvl2.speculative, gt2, v2))
+    nearest2 = (lvl2.hypotheses - gt2).abs().min(dim=1, keepdim=True).values
+    pool.add("recovery2/oracle", _np((nearest2 / gt2.clamp_min(1e-9))[v2]))
+
     # Level 1 at its own resolution: interval vs centre error, bracketed pixels.
     lvl1 = out.levels[1]
     h1 = tuple(lvl1.depth.shape[2:])
@@ -264,12 +281,16 @@ def _sample_stats(model: ZipMVS, batch: dict[str, torch.Tensor], pool: _Pool) ->
         pool.add(f"sens/{name}/refined", _rel(sv.depth, gt, valid))
 
 
-def _recovery(pool: _Pool) -> list[dict[str, float]]:
-    """Per centre-error bin: [lo, hi) edges (hi None for the last, open bin), share of pixels, and the
-    within-2 % shares of level 1, the GDS hypothesis (NaN without GDS) and the nearest hypothesis."""
-    centre, level1, oracle = pool.get("interval/centre_error"), pool.get("recovery/level1"), pool.get("recovery/oracle")
-    spec = pool.get("recovery/speculative")
-    edges = list(CENTRE_ERROR_BINS) + [float("inf")]
+def _recovery(pool: _Pool, level: int = 1) -> list[dict[str, float]]:
+    """Per centre-error bin of ``level`` (1 or 2): [lo, hi) edges (hi None for the last, open bin),
+    share of pixels, and the within-2 % shares of the level's depth (key ``level<l>_within_2pct``),
+    the GDS hypothesis (NaN without GDS) and the nearest hypothesis."""
+    if level == 1:
+        keys, bins = ("interval/centre_error", "recovery/level1", "recovery/oracle", "recovery/speculative"), CENTRE_ERROR_BINS
+    else:
+        keys, bins = tuple(f"recovery2/{k}" for k in ("centre_error", "level", "oracle", "speculative")), CENTRE_ERROR_BINS_LEVEL2
+    centre, level_err, oracle, spec = (pool.get(k) for k in keys)
+    edges = list(bins) + [float("inf")]
     rows = []
     for lo, hi in zip(edges[:-1], edges[1:]):
         inside = (centre >= lo) & (centre < hi)
@@ -281,7 +302,7 @@ def _recovery(pool: _Pool) -> list[dict[str, float]]:
         # The last bin is open: its upper edge is None (JSON null), not infinity.
         rows.append({"centre_error_from": lo, "centre_error_to": hi if math.isfinite(hi) else None,
                      "share": float(inside.mean()) if centre.size else 0.0,
-                     "level1_within_2pct": within_2(level1), "speculative_within_2pct": within_2(spec),
+                     f"level{level}_within_2pct": within_2(level_err), "speculative_within_2pct": within_2(spec),
                      "oracle_within_2pct": within_2(oracle)})
     return rows
 
@@ -312,6 +333,7 @@ def _group_report(pool: _Pool, hypotheses: int) -> dict[str, object]:
         "out_of_reach": float(pool.get("interval/out_of_reach").mean()),
     }
     report["recovery"] = _recovery(pool)
+    report["recovery_level2"] = _recovery(pool, level=2)
     err = pool.get("bracketed/error")
     report["bracketed"] = {
         "share_of_pixels": float(pool.get("bracketed/inside").mean()),
@@ -340,7 +362,7 @@ def precision_budget(
 
     Returns:
         {group: {"pixels", "stages", "oracle", "counterfactual", "sensitivity", "ceiling", "interval",
-        "recovery", "bracketed", "slots"}}.
+        "recovery", "recovery_level2", "bracketed", "slots"}}.
     """
     model.eval()
     pools: dict[str, _Pool] = {}
@@ -356,4 +378,5 @@ def precision_budget(
 
 
 __all__ = ["precision_budget", "within_shares", "centre_replaced_by_gt", "interval_scaled", "batchnorm_per_image",
-           "THRESHOLDS", "STAGES", "COUNTERFACTUALS", "SENSITIVITIES", "CENTRE_ERROR_BINS"]
+           "THRESHOLDS", "STAGES", "COUNTERFACTUALS", "SENSITIVITIES", "CENTRE_ERROR_BINS",
+           "CENTRE_ERROR_BINS_LEVEL2"]
