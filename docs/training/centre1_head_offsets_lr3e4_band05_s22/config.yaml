@@ -1,0 +1,54 @@
+# Session 16: level-1 features centred + --hypothesis-offsets (the level-2/1 regularisers read each hypothesis's offset; new channel starts at zero, regularizers.2 frozen so level 2 is unchanged); head (regularizers.1,refine) at rate 3e-4, --fine-inlier-band 0.05, EMA 0.99, frozen BatchNorm, --validate-start, 2,000 steps, seed 22.
+# Init: runs/centre_init.pt = zipmvs-centre-features --levels 1 --weights <d461594's zipmvs.pt> --out runs/centre_init.pt --middlebury ../shared/data/middlebury_eval3_q --sevenscenes ../shared/data/sevenscenes_seq --synthetic 8
+# 2026-12-25 on the 2-core AMD EPYC VM, 1 thread, niced, 2 runs side by side. Results: docs/precision.md (session 16). Finished record: no checkpoint kept.
+run-dir: runs/centre1_head_offsets_lr3e4_band05_s22
+steps: 2000
+batch-size: 2
+lr: 0.0003
+size: 384x512
+views: 5
+family: mixed
+train-scenes: 200
+train-start: 0
+val-scenes: 8
+mvsnet: []
+no-synthetic: false
+middlebury: ../shared/data/middlebury_eval3_q
+middlebury-val: Adirondack,Pipes,Vintage
+sevenscenes: ../shared/data/sevenscenes_seq
+sevenscenes-val: 4
+crop: 128x160
+scale-range:
+- 0.7
+- 1.0
+no-augment: false
+mix: synthetic=0.34,middlebury=0.33,sevenscenes=0.33
+val-size: 256x320
+validate-every: 400
+validate-start: true
+no-gds: false
+ddr-spacing: adaptive
+hypothesis-offsets: true
+interval-cap: null
+interval-cap-px: 0.0
+bn-recalibrate: 0
+train-only: regularizers.1,refine
+freeze-batchnorm: true
+gds-choice-loss: true
+slot-loss: 0.0
+loss-weights: ''
+fine-inlier-band: 0.05
+fine-reachable-only: false
+ema-decay: 0.99
+export-best: null
+cache-dir: runs/cache
+device: cpu
+threads: 1
+processes: 1
+workers: 0
+seed: 22
+checkpoint-every: 50
+init: runs/centre_init.pt
+export: null
+no-progress: true
+verbose: false
