@@ -1,0 +1,55 @@
+# Session 16: level 3's regulariser alone (--train-only regularizers.3) on 256x320 windows (level 3 at 32x40 instead of 16x20), from d461594, rate 2e-4, --fine-inlier-band 0.05, EMA 0.99, frozen BatchNorm, --validate-start, 1,000 steps, best chosen on synthetic + 7-Scenes only (--select-on), seed 22.
+# Init: runs/init_d461594.pt = git show d461594:zipmvs_ros/weights/zipmvs.pt (the shipped weights)
+# 2026-12-25 on the 2-core AMD EPYC VM, 1 thread, niced, 2 runs side by side. Results: docs/precision.md (session 16). Finished record: no checkpoint kept.
+run-dir: runs/reg3_w256_lr2e4_band05_s22
+steps: 1000
+batch-size: 2
+lr: 0.0002
+size: 384x512
+views: 5
+family: mixed
+train-scenes: 200
+train-start: 0
+val-scenes: 8
+mvsnet: []
+no-synthetic: false
+middlebury: ../shared/data/middlebury_eval3_q
+middlebury-val: Adirondack,Pipes,Vintage
+sevenscenes: ../shared/data/sevenscenes_seq
+sevenscenes-val: 4
+crop: 256x320
+scale-range:
+- 0.7
+- 1.0
+no-augment: false
+mix: synthetic=0.34,middlebury=0.33,sevenscenes=0.33
+val-size: 256x320
+validate-every: 250
+validate-start: true
+no-gds: false
+ddr-spacing: adaptive
+hypothesis-offsets: false
+interval-cap: null
+interval-cap-px: 0.0
+bn-recalibrate: 0
+train-only: regularizers.3
+select-on: synthetic,sevenscenes
+freeze-batchnorm: true
+gds-choice-loss: true
+slot-loss: 0.0
+loss-weights: ''
+fine-inlier-band: 0.05
+fine-reachable-only: false
+ema-decay: 0.99
+export-best: null
+cache-dir: runs/cache
+device: cpu
+threads: 1
+processes: 1
+workers: 0
+seed: 22
+checkpoint-every: 50
+init: runs/init_d461594.pt
+export: null
+no-progress: true
+verbose: false
