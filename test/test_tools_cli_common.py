@@ -5,6 +5,7 @@ import argparse
 import json
 import math
 
+import numpy as np
 import pytest
 
 from zipmvs_ros.tools.cli_common import finite_or_null, format_size, parse_size, strict_json
@@ -23,6 +24,14 @@ def test_strict_json_writes_null_for_non_finite_floats() -> None:
     # Finite values and non-floats pass unchanged; the input is not modified.
     assert finite_or_null(3) == 3 and finite_or_null(True) is True
     assert math.isnan(value["a"])
+
+
+def test_strict_json_takes_numpy_scalars_and_non_string_keys() -> None:
+    value = {"a": np.float32(1.5), "b": [np.int64(2), np.float64("nan"), np.bool_(True)], 3: "x"}
+    out = finite_or_null(value)
+    assert out == {"a": 1.5, "b": [2, None, True], "3": "x"}
+    assert type(out["a"]) is float and type(out["b"][0]) is int and type(out["b"][2]) is bool
+    assert json.loads(strict_json(value)) == out
 
 
 def test_parse_size_round_trip_and_refusals() -> None:

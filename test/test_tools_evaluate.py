@@ -16,7 +16,7 @@ from zipmvs_ros.core.preview import colorize, depth_panel, robust_range
 from zipmvs_ros.data.mvsnet_format import write_mvsnet_scene
 from zipmvs_ros.data.synthetic import FAMILIES, HELDOUT_SEEDS, make_sample
 from zipmvs_ros.tools.evaluate import (
-    ERROR_PICTURE_MAX, EvalCase, aggregate, error_picture, format_table, json_safe, main, score_case, summarize,
+    ERROR_PICTURE_MAX, EvalCase, aggregate, error_picture, format_table, main, score_case, summarize,
     synthetic_cases,
 )
 
@@ -109,12 +109,6 @@ class TestScoreAndAggregate:
     def test_empty_aggregate_refused(self) -> None:
         with pytest.raises(InputError):
             aggregate([], 0.5)
-
-
-def testjson_safe() -> None:
-    out = json_safe({"a": float("nan"), "b": [np.float32(1.5), np.int64(2), float("inf")], "c": "x"})
-    assert out == {"a": None, "b": [1.5, 2, None], "c": "x"}
-    json.dumps(out, allow_nan=False)
 
 
 def test_error_picture_layout() -> None:

@@ -45,7 +45,7 @@ from zipmvs_ros.model.cpu_kernels import cpu_kernels_apply
 from zipmvs_ros.model.export import ExportSpec
 from zipmvs_ros.model.inference import predict
 from zipmvs_ros.model.zipmvs import ZipMVS
-from zipmvs_ros.tools.cli_common import fail, parse_int_list, setup_logging
+from zipmvs_ros.tools.cli_common import fail, parse_int_list, setup_logging, strict_json
 from zipmvs_ros.tools.machine import cpu_model_name, isa_record
 from zipmvs_ros.core.heap import retain_freed_memory
 
@@ -295,7 +295,7 @@ def main(argv: list[str] | None = None) -> int:
         print(markdown_table(records))
         if args.json is not None:
             args.json.parent.mkdir(parents=True, exist_ok=True)
-            args.json.write_text(json.dumps(records, indent=1) + "\n")
+            args.json.write_text(strict_json(records, indent=1) + "\n")
     except ZipMVSError as exc:
         return fail(str(exc))
     return 0

@@ -26,7 +26,6 @@ domain derived from this process id, so a benchmark never talks to the network.
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import os
 import signal
@@ -39,7 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from zipmvs_ros.errors import ZipMVSError
-from zipmvs_ros.tools.cli_common import parse_size, setup_logging
+from zipmvs_ros.tools.cli_common import parse_size, setup_logging, strict_json
 from zipmvs_ros.core.heap import retain_freed_memory
 
 LOG = logging.getLogger("zipmvs.bench_node")
@@ -396,7 +395,7 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     print(format_report(report))
     if args.json:
-        args.json.write_text(json.dumps(asdict(report), indent=2))
+        args.json.write_text(strict_json(asdict(report)) + "\n")
     return 0
 
 

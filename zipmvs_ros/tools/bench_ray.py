@@ -32,7 +32,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from zipmvs_ros.tools.cli_common import parse_int_list, setup_logging
+from zipmvs_ros.tools.cli_common import parse_int_list, setup_logging, strict_json
 
 LOG = logging.getLogger("zipmvs.bench_ray")
 
@@ -125,7 +125,7 @@ def main(argv: list[str] | None = None) -> int:
         LOG.error("%s", err)
         return 1
     report["load_average_after"] = list(os.getloadavg())
-    text = json.dumps(report, indent=1)
+    text = strict_json(report, indent=1)
     if args.json is not None:
         args.json.write_text(text + "\n")
     print(text)

@@ -22,6 +22,8 @@ from pathlib import Path
 
 import torch
 
+from zipmvs_ros.tools.cli_common import strict_json
+
 LOG = logging.getLogger("zipmvs.bench_train")
 
 
@@ -127,7 +129,7 @@ def main(argv: list[str] | None = None) -> int:
     }
     print(json.dumps(result))
     if args.json is not None:
-        args.json.write_text(json.dumps(result, indent=2) + "\n")
+        args.json.write_text(strict_json(result) + "\n")
     return 0
 
 

@@ -41,7 +41,7 @@ from zipmvs_ros.data.sevenscenes import load_view_set, open_sequence
 from zipmvs_ros.data.view_set import ViewSet
 from zipmvs_ros.errors import InputError, ZipMVSError
 from zipmvs_ros.model.checkpoint import default_weights_path
-from zipmvs_ros.tools.cli_common import fail, setup_logging
+from zipmvs_ros.tools.cli_common import fail, setup_logging, strict_json
 from zipmvs_ros.tools.machine import cpu_model_name, isa_record
 
 LOG = logging.getLogger("zipmvs.bench_trees")
@@ -259,7 +259,7 @@ def main(argv: list[str] | None = None) -> int:
     print(json.dumps({c: {n: round(r["ratio_median"], 3) for n, r in rows.items()} for c, rows in result["cases"].items()}))
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(result, indent=2) + "\n")
+        args.json.write_text(strict_json(result) + "\n")
     return 0
 
 

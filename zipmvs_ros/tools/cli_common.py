@@ -8,6 +8,8 @@ import math
 import sys
 from typing import Any
 
+import numpy as np
+
 
 def setup_logging(verbose: bool = False) -> None:
     """Log to stderr with a compact format (INFO, or DEBUG when verbose)."""
@@ -49,16 +51,25 @@ def fail(message: str) -> int:
 
 
 def finite_or_null(value: Any) -> Any:
-    """``value`` with every NaN or infinite float (in nested dicts, lists and tuples) replaced by None.
+    """``value`` made strict-JSON-ready, recursively through dicts, lists and tuples: every NaN or
+    infinite float becomes None, numpy scalars become Python numbers, dict keys become strings.
 
-    ``json.dumps`` writes those as ``NaN`` / ``Infinity``, which Python reads back but strict JSON
-    parsers (jq, browsers, most other languages) refuse."""
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
+    ``json.dumps`` writes non-finite floats as ``NaN`` / ``Infinity``, which Python reads back but
+    strict JSON parsers (jq, browsers, most other languages) refuse, and it cannot write numpy
+    scalars at all."""
     if isinstance(value, dict):
-        return {k: finite_or_null(v) for k, v in value.items()}
+        return {str(k): finite_or_null(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
         return [finite_or_null(v) for v in value]
+    if isinstance(value, bool):
+        return value
+    if isinstance(value, (float, np.floating)):
+        number = float(value)
+        return number if math.isfinite(number) else None
+    if isinstance(value, np.integer):
+        return int(value)
+    if isinstance(value, np.bool_):
+        return bool(value)
     return value
 
 

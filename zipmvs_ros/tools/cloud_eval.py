@@ -43,6 +43,7 @@ from zipmvs_ros.core.camera import backproject, invert_pose
 from zipmvs_ros.errors import ConfigError, InputError, ZipMVSError
 from zipmvs_ros.core.frame import Frame
 from zipmvs_ros.core.fusion import voxel_downsample
+from zipmvs_ros.tools.cli_common import strict_json
 
 LOG = logging.getLogger(__name__)
 
@@ -438,9 +439,9 @@ def main(argv: list[str] | None = None) -> int:
         gt_xyz, _ = gt_cloud(refs)
         metrics = evaluate_cloud(cloud.xyz, gt_xyz, args.max_dist, args.voxel, args.max_points)
         out = metrics.to_dict()
-        print(json.dumps(out, indent=1))
+        print(strict_json(out, indent=1))
         if args.json is not None:
-            args.json.write_text(json.dumps(out, indent=1) + "\n")
+            args.json.write_text(strict_json(out, indent=1) + "\n")
         if args.render is not None or args.render_error is not None or args.render_gt is not None:
             K, pose = overview_camera(cloud.xyz, [f.world_T_cam for f in refs], (h, w))
             if args.render is not None:

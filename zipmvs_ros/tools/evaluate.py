@@ -31,7 +31,6 @@ Example:
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import math
 import statistics
@@ -43,7 +42,6 @@ from typing import Any, Iterator, Sequence
 import numpy as np
 
 from zipmvs_ros.errors import ConfigError, InputError, ZipMVSError
-from zipmvs_ros.core.frame import Frame
 from zipmvs_ros.core.preview import compose_preview, depth_panel, map_panel, robust_range, save_png
 from zipmvs_ros.data import middlebury_stereo
 from zipmvs_ros.data.mvsnet_format import load_view, open_scene, resize_nearest
@@ -51,7 +49,7 @@ from zipmvs_ros.data.sevenscenes import load_view_set, open_sequence, split_posi
 from zipmvs_ros.data.synthetic import FAMILIES, HELDOUT_SEEDS, make_sample
 from zipmvs_ros.data.training_set import find_scenes
 from zipmvs_ros.data.view_set import ViewSet
-from zipmvs_ros.tools.cli_common import fail, parse_size, setup_logging
+from zipmvs_ros.tools.cli_common import fail, parse_size, setup_logging, strict_json
 from zipmvs_ros.training.metrics import THRESHOLDS, depth_metrics
 from zipmvs_ros.core.heap import retain_freed_memory
 
@@ -290,20 +288,6 @@ def format_table(summary: dict[str, dict[str, float]]) -> str:
     return "\n".join(lines)
 
 
-def json_safe(obj: Any) -> Any:
-    """NaN / Inf -> None, numpy scalars -> Python, recursively (strict JSON)."""
-    if isinstance(obj, dict):
-        return {str(k): json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [json_safe(v) for v in obj]
-    if isinstance(obj, (np.floating, float)):
-        v = float(obj)
-        return v if math.isfinite(v) else None
-    if isinstance(obj, np.integer):
-        return int(obj)
-    return obj
-
-
 def _picture_name(key: str) -> str:
     return key.replace("/", "_") + ".png"
 
@@ -455,7 +439,7 @@ def main(argv: list[str] | None = None) -> int:
         return fail(str(exc))
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(json_safe(summary), indent=2, allow_nan=False) + "\n")
+        args.json.write_text(strict_json(summary) + "\n")
         LOG.info("wrote %s", args.json)
     weights = summary["weights"]
     size = "native" if args.size == "native" else f"{args.size[0]}x{args.size[1]}"
@@ -471,5 +455,5 @@ if __name__ == "__main__":
 
 __all__ = [
     "EvalCase", "CaseResult", "synthetic_cases", "mvsnet_cases", "middlebury_cases", "sevenscenes_cases", "score_case", "aggregate", "summarize",
-    "error_picture", "format_table", "json_safe", "build_parser", "run", "main",
+    "error_picture", "format_table", "build_parser", "run", "main",
 ]

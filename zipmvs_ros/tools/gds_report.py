@@ -13,7 +13,6 @@ Example:
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 from pathlib import Path
 
@@ -21,7 +20,7 @@ from pathlib import Path
 from zipmvs_ros.errors import ZipMVSError
 from zipmvs_ros.model.checkpoint import load_model
 from zipmvs_ros.tools.analysis_samples import add_sample_arguments, grouped_samples, prepare
-from zipmvs_ros.tools.cli_common import fail, setup_logging
+from zipmvs_ros.tools.cli_common import fail, setup_logging, strict_json
 from zipmvs_ros.training.speculator_report import speculator_report
 
 LOG = logging.getLogger("zipmvs.gds_report")
@@ -47,7 +46,7 @@ def main(argv: list[str] | None = None) -> int:
     except ZipMVSError as exc:
         return fail(str(exc))
     if args.json is not None:
-        args.json.write_text(json.dumps(report, indent=2) + "\n")
+        args.json.write_text(strict_json(report) + "\n")
     for level in ("level2", "level1"):
         stats = report[level]
         print(f"{level}: moved {100 * stats['moved']:.2f} % (median), abs rel spec {stats['spec_abs_rel']:.4f} vs input "

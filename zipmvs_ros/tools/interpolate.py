@@ -19,7 +19,6 @@ With a run's data options from its config (flags given here override it):
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import shutil
 from pathlib import Path
@@ -31,7 +30,7 @@ from zipmvs_ros.model.checkpoint import read_checkpoint, save_checkpoint
 from zipmvs_ros.model.config import ZipMVSConfig
 from zipmvs_ros.model.zipmvs import ZipMVS
 from zipmvs_ros.tools import train as train_tool
-from zipmvs_ros.tools.cli_common import fail, setup_logging
+from zipmvs_ros.tools.cli_common import fail, setup_logging, strict_json
 from zipmvs_ros.tools.run_config import parse_with_config
 from zipmvs_ros.training.trainer import (
     RECALIBRATION_SEED_OFFSET,
@@ -117,7 +116,7 @@ def main(argv: list[str] | None = None) -> int:
                      {k: round(v["within_2pct"], 3) for k, v in metrics.items()})
             if best is None or score > best[0]:
                 best = (score, path)
-        (args.run_dir / "interpolation.json").write_text(json.dumps(results, indent=2) + "\n")
+        (args.run_dir / "interpolation.json").write_text(strict_json(results) + "\n")
         if args.export is not None and best is not None:
             shutil.copyfile(best[1], args.export)
             LOG.info("best alpha: %s (score %.4f) -> %s", best[1].name, best[0], args.export)

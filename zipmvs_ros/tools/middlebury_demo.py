@@ -18,7 +18,6 @@ Example:
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 from pathlib import Path
 from typing import Any
@@ -31,8 +30,7 @@ from zipmvs_ros.core.frame import Frame
 from zipmvs_ros.core.keyframes import pair_scores
 from zipmvs_ros.core.preview import compose_preview, depth_panel, map_panel, save_png
 from zipmvs_ros.data.middlebury import MiddleburySet, load_set, project
-from zipmvs_ros.tools.cli_common import fail, parse_size, setup_logging
-from zipmvs_ros.tools.evaluate import json_safe
+from zipmvs_ros.tools.cli_common import fail, parse_size, setup_logging, strict_json
 from zipmvs_ros.core.heap import retain_freed_memory
 
 LOG = logging.getLogger("zipmvs.middlebury")
@@ -197,7 +195,7 @@ def main(argv: list[str] | None = None) -> int:
                             "weights": str(args.weights) if args.weights else "shipped",
                             "bbox_margin": args.bbox_margin},
                "views": records}
-    (args.out / "middlebury_summary.json").write_text(json.dumps(json_safe(summary), indent=2, allow_nan=False) + "\n")
+    (args.out / "middlebury_summary.json").write_text(strict_json(summary) + "\n")
     return 0
 
 

@@ -199,12 +199,11 @@ def main(argv: list[str] | None = None) -> int:
     """``python -m zipmvs_ros.tools.node_gt --bag B --maps M.npz``: rescore maps saved by
     ``zipmvs-bench-node --save-maps`` (e.g. against the past-only offline network)."""
     import argparse
-    import json
     import sys
     from dataclasses import asdict
 
     from zipmvs_ros.errors import ZipMVSError
-    from zipmvs_ros.tools.cli_common import setup_logging
+    from zipmvs_ros.tools.cli_common import setup_logging, strict_json
 
     p = argparse.ArgumentParser(prog="python -m zipmvs_ros.tools.node_gt", description=main.__doc__)
     p.add_argument("--bag", type=Path, required=True, help="the zipmvs-make-bag --sevenscenes bag")
@@ -228,9 +227,9 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     print(format_gt_report(report))
     if args.json:
-        args.json.write_text(json.dumps({"offline_sources": args.offline_sources, "summary": report.summary(),
+        args.json.write_text(strict_json({"offline_sources": args.offline_sources, "summary": report.summary(),
                                          "frames": [asdict(f) | {"meets_target": f.meets_target}
-                                                    for f in report.frames]}, indent=2))
+                                                    for f in report.frames]}) + "\n")
     return 0
 
 

@@ -27,7 +27,7 @@ from zipmvs_ros.core.pipeline import DepthEstimator
 from zipmvs_ros.data.sevenscenes import SevenScenesSequence, heldback_positions, load_view_set, open_sequence
 from zipmvs_ros.data.view_set import ViewSet
 from zipmvs_ros.errors import InputError, ZipMVSError
-from zipmvs_ros.tools.cli_common import fail, parse_size, setup_logging
+from zipmvs_ros.tools.cli_common import fail, parse_size, setup_logging, strict_json
 from zipmvs_ros.tools.node_gt import METRICS, FrameScore, score_map
 
 LOG = logging.getLogger("zipmvs.offline_consistency")
@@ -136,7 +136,7 @@ def main(argv: list[str] | None = None) -> int:
     print(json.dumps({k: {m: round(v, 4) for m, v in e.items()} for k, e in result["summary"].items()}))
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(result, indent=1) + "\n")
+        args.json.write_text(strict_json(result, indent=1) + "\n")
     return 0
 
 
