@@ -1,0 +1,55 @@
+# Memorisation test rerun (session 17, 2026-12-25 06:02-07:03, finished): mem_control's config (d461594's weights trained on Middlebury ArtL alone, whole image, no augmentation, batch 1, 1e-4, BatchNorm in batch mode while training) with --validate-start and validation every 50 steps, run to 400 steps, then resumed with --steps 2000 and --steps 4000 (the scaled schedule follows the last --steps: its decays fall at 1,000-1,833 of 2,000 and 2,000-3,667 of 4,000).
+# Links: runs/mem_artl/ArtL and runs/mem_artl/ArtLVal -> ../shared/data/middlebury_eval3_q/ArtL. Init: runs/init_d461594.pt = git show d461594:zipmvs_ros/weights/zipmvs.pt.
+# 2-core AMD EPYC VM, 1 thread, niced, side by side with mem_centre13_s17 / mem_fbn_s17. Results: docs/precision.md (session 17), docs/bench/memorisation_session17.json. Finished record: no checkpoint kept.
+run-dir: runs/mem_control2
+steps: 4000
+batch-size: 1
+lr: 0.0001
+size: 128x160
+views: 5
+family: mixed
+train-scenes: 1500
+train-start: 0
+val-scenes: 0
+mvsnet: []
+no-synthetic: true
+middlebury: runs/mem_artl
+middlebury-val: ArtLVal
+sevenscenes: null
+sevenscenes-val: 8
+crop: null
+scale-range:
+- 1.0
+- 1.0
+no-augment: true
+mix: ''
+val-size: null
+validate-every: 50
+validate-start: true
+no-gds: false
+ddr-spacing: adaptive
+hypothesis-offsets: false
+interval-cap: null
+interval-cap-px: null
+bn-recalibrate: 0
+train-only: ''
+select-on: ''
+freeze-batchnorm: false
+gds-choice-loss: false
+slot-loss: 0.0
+loss-weights: ''
+fine-inlier-band: 0.0
+fine-reachable-only: false
+ema-decay: 0.0
+export-best: null
+cache-dir: null
+device: cpu
+threads: 1
+processes: 1
+workers: 0
+seed: 0
+checkpoint-every: 50
+init: runs/init_d461594.pt
+export: null
+no-progress: true
+verbose: false
