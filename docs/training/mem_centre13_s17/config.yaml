@@ -1,6 +1,6 @@
 # Memorisation test from centred features (session 17, 2026-12-25 06:02-06:33, stopped at step 2,050 of 4,000): mem_control_s17's config from runs/centre13_init.pt = zipmvs-centre-features --levels 1,3 --weights <d461594's zipmvs.pt> --out runs/centre13_init.pt --middlebury ../shared/data/middlebury_eval3_q --sevenscenes ../shared/data/sevenscenes_seq --synthetic 8; run to 400, resumed with --steps 2000, then with --steps 4000 and stopped (it tied the control at step 2,000; the core went to mem_fbn_s17).
 # 2-core AMD EPYC VM, 1 thread, niced, side by side with mem_control_s17. Results: docs/precision.md (session 17). Stopped record: no checkpoint kept.
-run-dir: runs/mem_centre13
+run-dir: runs/mem_centre13_s17
 steps: 4000
 batch-size: 1
 lr: 0.0001

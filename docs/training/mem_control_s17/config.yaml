@@ -1,7 +1,7 @@
 # Memorisation test rerun (session 17, 2026-12-25 06:02-07:03, finished): mem_control's config (d461594's weights trained on Middlebury ArtL alone, whole image, no augmentation, batch 1, 1e-4, BatchNorm in batch mode while training) with --validate-start and validation every 50 steps, run to 400 steps, then resumed with --steps 2000 and --steps 4000 (the scaled schedule follows the last --steps: its decays fall at 1,000-1,833 of 2,000 and 2,000-3,667 of 4,000).
 # Links: runs/mem_artl/ArtL and runs/mem_artl/ArtLVal -> ../shared/data/middlebury_eval3_q/ArtL. Init: runs/init_d461594.pt = git show d461594:zipmvs_ros/weights/zipmvs.pt.
 # 2-core AMD EPYC VM, 1 thread, niced, side by side with mem_centre13_s17 / mem_fbn_s17. Results: docs/precision.md (session 17), docs/bench/memorisation_session17.json. Finished record: no checkpoint kept.
-run-dir: runs/mem_control2
+run-dir: runs/mem_control_s17
 steps: 4000
 batch-size: 1
 lr: 0.0001

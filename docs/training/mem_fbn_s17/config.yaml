@@ -1,6 +1,6 @@
 # Memorisation test with frozen BatchNorm (session 17, 2026-12-25 06:33-07:02, finished): mem_control_s17's config with --freeze-batchnorm (every BatchNorm normalises with d461594's running statistics while training, as at inference), 2,000 steps.
 # Links and init as in mem_control_s17. 2-core AMD EPYC VM, 1 thread, niced, side by side with mem_control_s17. Results: docs/precision.md (session 17), docs/bench/memorisation_session17.json. Finished record: no checkpoint kept.
-run-dir: runs/mem_fbn
+run-dir: runs/mem_fbn_s17
 steps: 2000
 batch-size: 1
 lr: 0.0001
