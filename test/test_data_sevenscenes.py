@@ -187,10 +187,11 @@ def test_gt_agreement_of_a_view_set(tmp_path: Path) -> None:
 def test_precision_report_gt_agreement_ceiling(tmp_path: Path) -> None:
     """zipmvs-precision-report's data ceiling for 7-Scenes: on the consistent synthetic plane every
     share is 1 (the held-back references and their sources, as zipmvs-eval picks them)."""
+    from zipmvs_ros.tools.evaluate import sevenscenes_cases
     from zipmvs_ros.tools.precision_report import sevenscenes_gt_agreement
 
     _write_sequence(tmp_path / "seq", [0.01 * i for i in range(200)])
-    shares = sevenscenes_gt_agreement(tmp_path / "seq", 2)
+    shares = sevenscenes_gt_agreement(tmp_path / "seq", sevenscenes_cases(tmp_path / "seq", 2, 5))
     assert set(shares) == {"within_1pct", "within_2pct", "within_5pct", "within_10pct"}
     assert shares["within_1pct"] == pytest.approx(1.0)
 
@@ -200,11 +201,12 @@ def test_precision_report_photometric_ceiling(tmp_path: Path) -> None:
     summary per reference (its four sources) and one pooled over every pair."""
     import argparse
 
+    from zipmvs_ros.tools.analysis_samples import grouped_view_sets
     from zipmvs_ros.tools.precision_report import photometric_ceilings
 
     _write_sequence(tmp_path / "seq", [0.01 * i for i in range(200)])
     args = argparse.Namespace(middlebury=None, scenes="", sevenscenes=tmp_path / "seq", sevenscenes_frames=2)
-    report = photometric_ceilings(args)
+    report = photometric_ceilings(list(grouped_view_sets(args)))
     assert set(report) == {"sevenscenes"}
     entry = report["sevenscenes"]
     assert entry["pairs"] == 8 and [len(r["peak_offsets"]) for r in entry["per_reference"]] == [4, 4]

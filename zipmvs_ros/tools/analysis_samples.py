@@ -50,12 +50,22 @@ def grouped_view_sets(args: argparse.Namespace) -> Iterator[tuple[str, ViewSet]]
             yield "sevenscenes", vs
 
 
-def grouped_samples(args: argparse.Namespace) -> Iterator[tuple[str, dict[str, torch.Tensor]]]:
-    """(group, sample) for the data ``args`` name; groups "middlebury", "sevenscenes", "synthetic"."""
-    for group, vs in grouped_view_sets(args):
-        yield group, frames_to_item(vs.frames, vs.depth_min, vs.depth_max, inference_size(vs.frames[0].hw))
+def view_set_sample(vs: ViewSet) -> dict[str, torch.Tensor]:
+    """The network's input sample of one view set, at the pipeline's size for its images."""
+    return frames_to_item(vs.frames, vs.depth_min, vs.depth_max, inference_size(vs.frames[0].hw))
+
+
+def synthetic_samples(args: argparse.Namespace) -> Iterator[tuple[str, dict[str, torch.Tensor]]]:
+    """("synthetic", sample) for ``args.synthetic`` validation scenes (none when it is 0)."""
     if args.synthetic > 0:
         seeds = range(VALIDATION_SEED_START, VALIDATION_SEED_START + args.synthetic)
         ds = SyntheticMVSDataset(seeds, "mixed", args.size, 5)
         for i in range(len(ds)):
             yield "synthetic", ds[i]
+
+
+def grouped_samples(args: argparse.Namespace) -> Iterator[tuple[str, dict[str, torch.Tensor]]]:
+    """(group, sample) for the data ``args`` name; groups "middlebury", "sevenscenes", "synthetic"."""
+    for group, vs in grouped_view_sets(args):
+        yield group, view_set_sample(vs)
+    yield from synthetic_samples(args)

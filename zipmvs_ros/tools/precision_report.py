@@ -18,16 +18,17 @@ from __future__ import annotations
 import argparse
 import logging
 from pathlib import Path
-
+from typing import Iterable
 
 import numpy as np
 
 from zipmvs_ros.data.sevenscenes import open_sequence, view_set_gt_agreement
+from zipmvs_ros.data.view_set import ViewSet
 from zipmvs_ros.errors import ZipMVSError
 from zipmvs_ros.model.checkpoint import load_model
-from zipmvs_ros.tools.analysis_samples import add_sample_arguments, grouped_samples, grouped_view_sets, prepare
+from zipmvs_ros.tools.analysis_samples import (add_sample_arguments, grouped_view_sets, prepare, synthetic_samples,
+                                               view_set_sample)
 from zipmvs_ros.tools.cli_common import fail, setup_logging, strict_json
-from zipmvs_ros.tools.evaluate import sevenscenes_cases
 from zipmvs_ros.tools.train import DEFAULT_MIDDLEBURY_VAL
 from zipmvs_ros.training.cost_profile import cost_profile
 from zipmvs_ros.training.photometric_agreement import NccSweep, summarise, view_set_photometric_agreement
@@ -110,21 +111,21 @@ def format_report(report: dict[str, dict[str, object]]) -> str:
     return "\n".join(lines)
 
 
-def sevenscenes_gt_agreement(root: Path, frames: int) -> dict[str, float]:
+def sevenscenes_gt_agreement(root: Path, view_sets: Iterable[ViewSet]) -> dict[str, float]:
     """Share of the 7-Scenes references' GT pixels that agree with their sources' own GT within
-    1 / 2 / 5 / 10 % (:func:`data.sevenscenes.view_set_gt_agreement`, the view sets the budget
-    and zipmvs-eval use): the data's own ceiling."""
+    1 / 2 / 5 / 10 % (:func:`data.sevenscenes.view_set_gt_agreement`; ``view_sets`` are the
+    sequence's under ``root``, those the budget and zipmvs-eval use): the data's own ceiling."""
     seq = open_sequence(root)
-    return within_shares(np.concatenate([view_set_gt_agreement(seq, vs) for vs in sevenscenes_cases(root, frames, 5)]))
+    return within_shares(np.concatenate([view_set_gt_agreement(seq, vs) for vs in view_sets]))
 
 
-def photometric_ceilings(args: argparse.Namespace) -> dict[str, dict[str, object]]:
+def photometric_ceilings(view_sets: Iterable[tuple[str, ViewSet]]) -> dict[str, dict[str, object]]:
     """Per group of photographs (Middlebury, 7-Scenes): do the images agree with their GT through
     the poses? (:mod:`training.photometric_agreement`; no network.) The pooled summary of every
     (reference, source) pair and each reference's own summary."""
     pairs: dict[str, list[NccSweep]] = {}
     per_reference: dict[str, list[dict[str, object]]] = {}
-    for group, vs in grouped_view_sets(args):
+    for group, vs in view_sets:
         sweeps = view_set_photometric_agreement(vs.frames)
         pairs.setdefault(group, []).extend(sweeps)
         per_reference.setdefault(group, []).append({"key": vs.key, **summarise(sweeps),
@@ -140,16 +141,18 @@ def main(argv: list[str] | None = None) -> int:
         return fail(refusal)
     try:
         model = load_model(args.weights)
-        samples = list(grouped_samples(args))
+        # Photographs are read once: the network's samples and both data ceilings use the same view sets.
+        view_sets = list(grouped_view_sets(args))
+        samples = [(group, view_set_sample(vs)) for group, vs in view_sets] + list(synthetic_samples(args))
         report = precision_budget(model, samples)
         for group, profile in cost_profile(model, samples).items():
             report[group]["cost_profile"] = profile
-        for group, agreement in photometric_ceilings(args).items():
+        for group, agreement in photometric_ceilings(view_sets).items():
             report[group]["ceiling"]["photometric_agreement"] = agreement  # type: ignore[index]
         if args.sevenscenes is not None:
             ceiling = report["sevenscenes"]["ceiling"]
-            ceiling["gt_agreement_across_views"] = sevenscenes_gt_agreement(args.sevenscenes,  # type: ignore[index]
-                                                                            args.sevenscenes_frames)
+            ceiling["gt_agreement_across_views"] = sevenscenes_gt_agreement(  # type: ignore[index]
+                args.sevenscenes, [vs for group, vs in view_sets if group == "sevenscenes"])
     except ZipMVSError as exc:
         return fail(str(exc))
     if args.json is not None:

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from zipmvs_ros.core.camera import invert_pose
+from zipmvs_ros.core.camera import backproject, invert_pose
 from zipmvs_ros.core.frame import Frame
 from zipmvs_ros.errors import InputError
 
@@ -82,9 +82,7 @@ def ncc_sweep(ref: Frame, src: Frame, step: float = STEP, steps: int = STEPS, wi
     gt = np.asarray(ref.depth_gt, dtype=np.float64)
     valid = np.isfinite(gt) & (gt > 0)
     texture = np.sqrt(np.maximum(_box(g0 * g0, window) - _box(g0, window) ** 2, 0.0)) > min_texture
-    u0, v0 = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
-    K = ref.K
-    rays = np.stack([(u0 - K[0, 2]) / K[0, 0], (v0 - K[1, 2]) / K[1, 1], np.ones_like(u0)]).reshape(3, -1)
+    rays = backproject(np.ones((h, w)), ref.K).reshape(-1, 3).T  # (3, H*W), z = 1
     src_T_ref = invert_pose(src.world_T_cam) @ np.asarray(ref.world_T_cam, dtype=np.float64)
     inv_gt = 1.0 / np.where(valid, gt, 1.0).reshape(-1)
     margin = window // 2
